@@ -1,0 +1,1 @@
+"""The ``ficc`` command-line front end (installed as ``ficc_zoo.cli``)."""
