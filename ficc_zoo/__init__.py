@@ -4,11 +4,21 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
+from .adapter import ActionAdapter
 from .config import FICCConfig, ObsConfig
 from .errors import FICCError
 from .model import FICCLoss, FICCModel, LatentAction
 
-__all__ = ["FICCConfig", "FICCError", "FICCLoss", "FICCModel", "LatentAction", "ObsConfig", "__version__"]
+__all__ = [
+    "ActionAdapter",
+    "FICCConfig",
+    "FICCError",
+    "FICCLoss",
+    "FICCModel",
+    "LatentAction",
+    "ObsConfig",
+    "__version__",
+]
 
 
 def _extend_path_for_source_checkout() -> None:
