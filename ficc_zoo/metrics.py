@@ -247,10 +247,14 @@ def cosine_similarity(a: ArrayLike, b: ArrayLike) -> float:
     return float((num / np.maximum(den, 1e-12)).mean())
 
 
-def transfer_ratio(inferred: float, adapter: float, random: float) -> float:
-    """(b - c) / (a - c): 1 when adapter codes of the true actions drive D as well as inferred codes."""
+def transfer_ratio(inferred: float, adapter: float, random: float, min_gap: float = 1e-3) -> float:
+    """(b - c) / (a - c): 1 when adapter codes of the true actions drive D as well as inferred codes.
+
+    Undefined (NaN) unless inferred codes beat random ones by ``min_gap``: without a gap there is no
+    control for the adapter to transfer.
+    """
     gap = inferred - random
-    if abs(gap) < 1e-9:
+    if gap <= min_gap:
         return float("nan")
     return (adapter - random) / gap
 
@@ -269,25 +273,49 @@ def f1_score(pred: ArrayLike, target: ArrayLike) -> float:
     return 1.0 if denom == 0 else 2.0 * tp / denom
 
 
+def change_counts(pred_diff: ArrayLike, true_diff: ArrayLike, threshold: float = 0.1) -> NDArray[np.int64]:
+    """Counts [[tp, predicted, true] for brightened, same for darkened]: sums over batches stay exact."""
+    pb, pd = change_masks(pred_diff, threshold)
+    tb, td = change_masks(true_diff, threshold)
+    return np.array(
+        [
+            [int((pb & tb).sum()), int(pb.sum()), int(tb.sum())],
+            [int((pd & td).sum()), int(pd.sum()), int(td.sum())],
+        ],
+        dtype=np.int64,
+    )
+
+
+def _f1(tp: int, n_pred: int, n_true: int) -> float:
+    return 1.0 if n_pred + n_true == 0 else 2.0 * tp / (n_pred + n_true)
+
+
+def f1_from_counts(counts: ArrayLike) -> dict[str, float]:
+    """Brightened, darkened and pooled ("changed") F1 from :func:`change_counts` output."""
+    c = np.asarray(counts, dtype=np.int64).reshape(2, 3)
+    both = c.sum(0)
+    return {"brightened": _f1(*c[0]), "darkened": _f1(*c[1]), "changed": _f1(*both)}
+
+
 def changed_pixel_f1(pred_diff: ArrayLike, true_diff: ArrayLike, threshold: float = 0.1) -> dict[str, float]:
     """F1 of predicted brightened / darkened pixel maps against the true ones (and both pooled).
 
     Plain PSNR rewards copying the last frame (only ~1% of Atari pixels change per step); this scores
-    only the pixels that change.
+    only the pixels that change. ``threshold`` is on the [-1, 1] difference scale.
     """
-    pb, pd = change_masks(pred_diff, threshold)
-    tb, td = change_masks(true_diff, threshold)
-    both_p = np.concatenate([pb.ravel(), pd.ravel()])
-    both_t = np.concatenate([tb.ravel(), td.ravel()])
-    return {"brightened": f1_score(pb, tb), "darkened": f1_score(pd, td), "changed": f1_score(both_p, both_t)}
+    return f1_from_counts(change_counts(pred_diff, true_diff, threshold))
+
+
+def psnr_from_mse(mse: float, peak: float = 1.0) -> float:
+    """PSNR in dB of a mean squared error (floored at 1e-12, i.e. 120 dB for a perfect match)."""
+    return 10.0 * math.log10(peak * peak / max(mse, 1e-12))
 
 
 def psnr(pred: ArrayLike, target: ArrayLike, peak: float = 1.0) -> float:
     """PSNR in dB from the MSE pooled over all images (so unchanged frames do not give infinities)."""
     x = np.asarray(pred, dtype=np.float64)
     y = np.asarray(target, dtype=np.float64)
-    mse = float(((x - y) ** 2).mean())
-    return 10.0 * math.log10(peak * peak / max(mse, 1e-12))
+    return psnr_from_mse(float(((x - y) ** 2).mean()), peak)
 
 
 def psnr_gain(pred: ArrayLike, target: ArrayLike, last_frame: ArrayLike, peak: float = 1.0) -> float:
@@ -301,6 +329,7 @@ __all__ = [
     "active_codes",
     "adapter_purity",
     "ceiling_normalised",
+    "change_counts",
     "change_masks",
     "changed_pixel_f1",
     "code_to_action",
@@ -309,6 +338,7 @@ __all__ = [
     "cosine_similarity",
     "counting_accuracy",
     "counting_table",
+    "f1_from_counts",
     "f1_score",
     "identifiability_ceiling",
     "is_collapsed",
@@ -318,6 +348,7 @@ __all__ = [
     "nmi",
     "perplexity",
     "psnr",
+    "psnr_from_mse",
     "psnr_gain",
     "transfer_ratio",
 ]

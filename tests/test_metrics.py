@@ -119,6 +119,8 @@ def test_cosine_and_transfer() -> None:
     assert M.transfer_ratio(0.9, 0.5, 0.5) == pytest.approx(0.0)
     assert M.transfer_ratio(0.9, 0.7, 0.5) == pytest.approx(0.5)
     assert math.isnan(M.transfer_ratio(0.5, 0.6, 0.5))
+    # Random codes beating inferred ones: no control to transfer.
+    assert math.isnan(M.transfer_ratio(0.4, 0.6, 0.5))
 
 
 def test_changed_pixel_f1() -> None:
@@ -138,6 +140,9 @@ def test_changed_pixel_f1() -> None:
     # Sub-threshold noise is not a change.
     noisy = true + rng.uniform(-0.05, 0.05, size=true.shape)
     assert M.changed_pixel_f1(noisy, true)["changed"] == 1.0
+    # Counts summed over batches give the F1 of the whole set.
+    summed = M.change_counts(half[:7], true[:7]) + M.change_counts(half[7:], true[7:])
+    assert M.f1_from_counts(summed) == M.changed_pixel_f1(half, true)
     # Nothing to find and nothing found is perfect.
     assert M.f1_score(np.zeros(5, bool), np.zeros(5, bool)) == 1.0
 
