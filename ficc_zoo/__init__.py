@@ -8,6 +8,7 @@ from .adapter import ActionAdapter
 from .config import FICCConfig, ObsConfig
 from .errors import FICCError
 from .model import FICCLoss, FICCModel, LatentAction
+from .registry import list_models, load
 
 __all__ = [
     "ActionAdapter",
@@ -18,6 +19,8 @@ __all__ = [
     "LatentAction",
     "ObsConfig",
     "__version__",
+    "list_models",
+    "load",
 ]
 
 
