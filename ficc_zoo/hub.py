@@ -190,7 +190,7 @@ def verify_snapshot(directory: Path, name: str) -> dict[str, str]:
     return files
 
 
-def _cached_commit(repo_id: str, revision: str | None) -> Path | None:
+def cached_snapshot(repo_id: str, revision: str | None) -> Path | None:
     """The cached snapshot for a commit sha, tag or branch, without touching the network."""
     repo_dir = hf_cache_dir() / f"models--{repo_id.replace('/', '--')}"
     rev = revision or "main"
@@ -225,7 +225,7 @@ def pull_from_hub(
         validate_revision(revision)
     name = f"{repo_id}@{revision}" if revision else repo_id
     offline = is_offline(offline)
-    cached = _cached_commit(repo_id, revision) if (cache_first or offline) else None
+    cached = cached_snapshot(repo_id, revision) if (cache_first or offline) else None
     if cached is not None:
         return Snapshot(cached, repo_id, cached.name, verify_snapshot(cached, name))
     if offline:
@@ -460,7 +460,8 @@ class PushResult:
         pin = {"repo_id": self.repo_id, "revision": self.revision, "tag": self.tag}
         if self.target == "dir":
             entry["registry_dir"] = {"path": self.location, **pin}
-        elif self.target == "hub":
+        else:
+            # A git remote that serves the Hub API (the Hub itself, a mirror) is pinned the same way.
             entry["hub"] = pin
         return entry
 
@@ -542,7 +543,7 @@ def push_to_hub(
             401: "the token is invalid or expired; run `hf auth login` again",
             403: f"the token may not write to {repo_id}; use a write token or an org you belong to",
             409: f"tag {tag!r} already exists; tags are immutable, choose a new one",
-        }.get(status or 0, "see the Hub's message")
+        }.get(status or 0, _first_line(e))
         raise HubError(f"push to {url}/{repo_id} failed at {step} (HTTP {status}): {hint}") from None
     return _result("hub", url, repo_id, revision, tag, files, run_dir, games)
 
@@ -773,6 +774,7 @@ __all__ = [
     "PushResult",
     "Snapshot",
     "build_card",
+    "cached_snapshot",
     "eval_results",
     "hf_cache_dir",
     "is_commit_sha",
