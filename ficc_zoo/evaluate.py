@@ -108,20 +108,28 @@ class Transitions:
         return int(self.frame.size)
 
 
-def labelled_transitions(store: LabelledStore, limit: int = 0) -> Transitions:
-    """Every transition inside an episode whose action is recorded, in order, the first ``limit`` of them."""
+def labelled_transitions(store: LabelledStore, limit: int = 0, require_labels: bool = True) -> Transitions:
+    """Every transition inside an episode whose action is recorded, in order, the first ``limit`` of them.
+
+    With ``require_labels=False`` an unlabelled store gives all in-episode transitions, with action -1.
+    """
     labels = store.labels
     if labels is None or "actions" not in labels:
-        raise DataError(
-            "the recording has no action labels; record held-out data with "
-            "`ficc collect ENV --labels --out DIR`"
-        )
-    actions = np.asarray(labels["actions"]).astype(np.int64)
+        if require_labels:
+            raise DataError(
+                "the recording has no action labels; record held-out data with "
+                "`ficc collect ENV --labels --out DIR`"
+            )
+        total_frames = max((int(end) for _, end in store.episodes), default=0)
+        actions = np.full(total_frames, -1, dtype=np.int64)
+    else:
+        actions = np.asarray(labels["actions"]).astype(np.int64)
     frames, acts, eps = [], [], []
     total = 0
     for e, (start, end) in enumerate(store.episodes):
         idx = np.arange(start, end - 1)
-        idx = idx[actions[idx] >= 0]
+        if require_labels:
+            idx = idx[actions[idx] >= 0]
         if limit:
             idx = idx[: max(limit - total, 0)]
         frames.append(idx)
@@ -140,13 +148,13 @@ def _episode_starts(store: LabelledStore) -> tuple[np.ndarray, np.ndarray]:
     return eps[:, 0], eps[:, 1]
 
 
-def stacked_observations(store: LabelledStore, frame_idx: np.ndarray) -> np.ndarray:
+def stacked_observations(store: LabelledStore, frame_idx: np.ndarray, stack: int) -> np.ndarray:
     """Observations (N, C * stack, H, W) uint8 at global frames ``frame_idx``.
 
     The observation at frame i stacks frames i - stack + 1 .. i, repeating the episode's first frame
     before it (the stacking the sampler and the environment wrappers use).
     """
-    k = store.obs.frame_stack
+    k = stack
     starts, ends = _episode_starts(store)
     ep = np.searchsorted(starts, frame_idx, side="right") - 1
     if (ep < 0).any() or (frame_idx >= ends[ep]).any():
@@ -182,9 +190,42 @@ def encode_frames(
     device = next(model.parameters()).device
     with torch.inference_mode():
         for sl in _batches(frame_idx.size, batch_size):
-            obs = torch.from_numpy(stacked_observations(store, frame_idx[sl])).to(device)
+            obs = torch.from_numpy(stacked_observations(store, frame_idx[sl], model.config.obs.frame_stack))
+            obs = obs.to(device)
             out.append(model.encode(obs))
     return torch.cat(out)
+
+
+@dataclass
+class Inference:
+    """Encoded states of a transition set and what the LAG says about each transition."""
+
+    #: R(o) of every distinct frame involved, (F, C, S, S) on the model's device.
+    states: torch.Tensor
+    #: Rows of ``states`` holding s_t and s_{t+1} of each transition.
+    cur: torch.Tensor
+    nxt: torch.Tensor
+    codes: np.ndarray
+    pre_quant: np.ndarray
+
+
+def infer_transitions(
+    model: FICCModel, store: LabelledStore, trans: Transitions, batch_size: int
+) -> Inference:
+    """Encode every frame that starts or ends a transition once, then run the LAG on each transition."""
+    import torch
+
+    frame_ids = np.unique(np.concatenate([trans.frame, trans.frame + 1]))
+    states = encode_frames(model, store, frame_ids, batch_size)
+    cur = torch.as_tensor(np.searchsorted(frame_ids, trans.frame), device=states.device)
+    nxt = torch.as_tensor(np.searchsorted(frame_ids, trans.frame + 1), device=states.device)
+    codes_l, pre_l = [], []
+    with torch.inference_mode():
+        for sl in _batches(len(trans), batch_size):
+            la = model.infer_latent_action(states[cur[sl]], states[nxt[sl]])
+            codes_l.append(la.code.cpu().numpy())
+            pre_l.append(la.pre_quant.float().cpu().numpy())
+    return Inference(states, cur, nxt, np.concatenate(codes_l).astype(np.int64), np.concatenate(pre_l))
 
 
 def _projection(model: FICCModel, states: torch.Tensor) -> torch.Tensor:
@@ -193,17 +234,12 @@ def _projection(model: FICCModel, states: torch.Tensor) -> torch.Tensor:
 
 
 def _check_compatible(model: FICCModel, store: LabelledStore) -> None:
-    mo, so = model.config.obs, store.obs
-    if (mo.height, mo.width, mo.grayscale, mo.frame_stack) != (
-        so.height,
-        so.width,
-        so.grayscale,
-        so.frame_stack,
-    ):
+    mo = model.config.obs
+    shape = tuple(store.frames(np.zeros(1, dtype=np.int64)).shape[1:])
+    if shape != mo.frame_shape:
         raise DataError(
-            f"the store was preprocessed as {so.height}x{so.width} {'gray' if so.grayscale else 'RGB'} "
-            f"x{so.frame_stack} but the model expects {mo.height}x{mo.width} "
-            f"{'gray' if mo.grayscale else 'RGB'} x{mo.frame_stack}; open the data with the model's ObsConfig"
+            f"the recording's frames are {shape} (H, W, C) but the model expects {mo.frame_shape}; "
+            "open the data with the model's ObsConfig (ficc_zoo.data.open_dataset(path, model.config.obs))"
         )
 
 
@@ -315,7 +351,6 @@ def run_evaluation(
     progress: bool = False,
 ) -> EvaluationResult:
     """:func:`evaluate`, also returning the fitted adapter and the inferred codes (for figures)."""
-    import torch
 
     from .adapter import ActionAdapter
 
@@ -337,22 +372,9 @@ def run_evaluation(
         )
     _log(progress, f"{n} labelled transitions from {len(set(trans.episode.tolist()))} episode(s)")
 
-    # Encode every frame that starts or ends a transition once.
-    frame_ids = np.unique(np.concatenate([trans.frame, trans.frame + 1]))
-    states = encode_frames(model, store, frame_ids, cfg.batch_size)
-    row = {int(f): i for i, f in enumerate(frame_ids.tolist())}
-    cur = torch.as_tensor([row[int(f)] for f in trans.frame.tolist()], device=states.device)
-    nxt = torch.as_tensor([row[int(f) + 1] for f in trans.frame.tolist()], device=states.device)
-    _log(progress, f"encoded {frame_ids.size} observations")
-
-    codes_l, pre_l = [], []
-    with torch.inference_mode():
-        for sl in _batches(n, cfg.batch_size):
-            la = model.infer_latent_action(states[cur[sl]], states[nxt[sl]])
-            codes_l.append(la.code.cpu().numpy())
-            pre_l.append(la.pre_quant.float().cpu().numpy())
-    codes = np.concatenate(codes_l).astype(np.int64)
-    pre_quant = np.concatenate(pre_l)
+    inf = infer_transitions(model, store, trans, cfg.batch_size)
+    states, cur, nxt, codes, pre_quant = inf.states, inf.cur, inf.nxt, inf.codes, inf.pre_quant
+    _log(progress, f"encoded {states.shape[0]} observations")
 
     ident = read_identifiability(data_dir, getattr(store, "path", None))
     num_actions = _num_actions(store, ident, trans.action)
