@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from ficc_zoo.cli.main import main
 
 from ficc_zoo import FICCConfig, FICCModel
-from ficc_zoo.cli.main import main
 from ficc_zoo.data import open_dataset
 from ficc_zoo.evaluate import (
     CARD_BEGIN,
