@@ -1,0 +1,515 @@
+"""Batched EfficientZero MCTS written as numpy array operations over ``[nodes * roots, actions]``.
+
+Every simulation expands exactly one new node per root, so node ``k`` of every tree is created by
+simulation ``k`` (node 0 is the root) and all per-node data live in flat arrays indexed by the *row*
+``k * B + b``. The same row addresses the hidden and LSTM states: simulation ``k``'s network outputs
+are batch ``k`` of the state pool, root ``b`` is entry ``b`` of that batch. Selection walks down all
+``B`` trees at once, one depth level per step (roots that reached a leaf drop out of the step);
+backpropagation updates every node on every path with a handful of vectorised operations.
+
+Semantics are those of the reference EfficientZero C++ tree (``core/ctree/cnode.cpp``), namely
+
+* pUCT ``Q_norm + P * sqrt(N) / (1 + n_a) * (c_init + log((N + c_base + 1) / c_base))`` with ``N``
+  the parent's visit count minus one (the sum of its children's visits);
+* priors ``softmax(logits)``, mixed with root noise as ``(1 - frac) * P + frac * noise``;
+* the edge value ``r + gamma * V(child)`` with ``r = vp(child) - vp(parent)``, or ``r = vp(child)``
+  when the parent *is reset*: a node is reset when its depth is a positive multiple of
+  ``lstm_horizon``, and then its LSTM state is zeroed before its children are expanded. The root is
+  never reset (its value prefix and LSTM state come from the caller; the initial inference gives 0);
+* unvisited children are valued at the parent's mean Q: ``(parent_q + sum_visited Q) / (n + 1)`` for
+  inner nodes, ``sum_visited Q / n`` (0 with no visited child) at the root, where ``parent_q`` is the
+  mean Q of the node's parent on the current path;
+* tree-global soft min-max normalisation over the edge values of all expanded non-root nodes,
+  recomputed after every simulation: ``(v - min) / max(max - min, min_max_delta)`` when
+  ``max > min``, ``v`` unchanged otherwise (the reference's rule), then clipped to ``[0, 1]``;
+* the root starts with one visit and value 0, so the returned root value is shrunk by ``S / (S + 1)``.
+
+Differences from the reference, on purpose:
+
+* the reference refreshes the min-max statistics with each node's reward taken against the node
+  visited just before it in a depth-first walk, not against its parent (verified to change the visit
+  counts at 99% of roots with non-zero value prefixes); here every reward is against the true parent;
+* ties are broken deterministically by the lowest action index among exactly equal scores (the
+  reference picks at random among scores within 1e-6). Every node's first selection is such a tie
+  (the exploration term is 0 while ``N = 0``), so action 0 is always the first child explored below
+  a freshly expanded node.
+
+Statistics are float64; scores are computed with the reference's operation order so that a plain
+per-node implementation reproduces the visit counts exactly (``tests/test_mcts.py``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from ..errors import ConfigError, DataError
+
+__all__ = [
+    "MCTSConfig",
+    "RecurrentFn",
+    "RecurrentOutput",
+    "SearchResult",
+    "batched_search",
+    "default_reset_lstm",
+    "default_stack",
+    "default_take",
+    "dirichlet_noise",
+    "select_action",
+]
+
+
+@dataclass(frozen=True)
+class MCTSConfig:
+    """Search constants; the defaults are EfficientZero's Atari settings."""
+
+    num_simulations: int = 50
+    #: Discount per agent step (0.997 per frame, frame skip 4).
+    discount: float = 0.997**4
+    pb_c_base: float = 19652.0
+    pb_c_init: float = 1.25
+    root_dirichlet_alpha: float = 0.3
+    root_exploration_fraction: float = 0.25
+    #: The value-prefix LSTM restarts from zeros at every depth that is a multiple of this.
+    lstm_horizon: int = 5
+    #: Floor of the min-max denominator.
+    min_max_delta: float = 0.01
+
+    def __post_init__(self) -> None:
+        if self.num_simulations < 0:
+            raise ConfigError(f"num_simulations={self.num_simulations} must be >= 0")
+        if not 0.0 < self.discount <= 1.0:
+            raise ConfigError(f"discount={self.discount} must lie in (0, 1]")
+        if self.pb_c_base <= 0.0:
+            raise ConfigError(f"pb_c_base={self.pb_c_base} must be > 0")
+        if self.root_dirichlet_alpha <= 0.0:
+            raise ConfigError(f"root_dirichlet_alpha={self.root_dirichlet_alpha} must be > 0")
+        if not 0.0 <= self.root_exploration_fraction <= 1.0:
+            raise ConfigError(
+                f"root_exploration_fraction={self.root_exploration_fraction} must lie in [0, 1]"
+            )
+        if self.lstm_horizon < 1:
+            raise ConfigError(f"lstm_horizon={self.lstm_horizon} must be >= 1")
+        if self.min_max_delta <= 0.0:
+            raise ConfigError(f"min_max_delta={self.min_max_delta} must be > 0")
+
+
+class RecurrentOutput(NamedTuple):
+    """What the dynamics + prediction networks return for a batch of ``N`` expanded leaves."""
+
+    value: np.ndarray  # (N,) scalar values (already inverse-transformed)
+    value_prefix: np.ndarray  # (N,) scalar value prefixes
+    policy_logits: np.ndarray  # (N, A)
+    hidden: Any  # opaque batch of N hidden states, e.g. a torch.Tensor (N, C, S, S)
+    lstm: Any  # opaque batch of N LSTM states, e.g. a tuple of (1, N, H) tensors; may be None
+
+
+#: ``(hidden batch, lstm batch, actions (N,) int64) -> RecurrentOutput`` for the leaves' parents' states.
+RecurrentFn = Callable[[Any, Any, np.ndarray], RecurrentOutput]
+
+
+class SearchResult(NamedTuple):
+    visit_counts: np.ndarray  # (B, A) int64
+    root_values: np.ndarray  # (B,) float64, value sum / (S + 1)
+    q_values: np.ndarray  # (B, A) float64, r + gamma V(child); the root's mean Q for unvisited children
+
+
+# --------------------------------------------------------------------------------------------------
+# State pools. A "batch" of states is a torch.Tensor or np.ndarray with the batch in dim 0, or a
+# tuple/list of them with the batch in dim 1 (LSTM (h, c) of shape (layers, N, H)); None means no
+# state. A pool stacks per-simulation batches along a new simulation axis: dim 0 for arrays, dim 1
+# for the members of a tuple, so that pool[sim, b] (or member[:, sim, b]) is one state.
+
+
+def _is_torch(x: Any) -> bool:
+    return type(x).__module__.startswith("torch")
+
+
+def _stack_member(batches: Sequence[Any], dim: int) -> Any:
+    if _is_torch(batches[0]):
+        import torch
+
+        return torch.stack(list(batches), dim=dim)
+    return np.stack([np.asarray(b) for b in batches], axis=dim)
+
+
+def default_stack(batches: Sequence[Any]) -> Any:
+    """Stack per-simulation state batches along a new simulation axis (dim 0; dim 1 inside tuples)."""
+    first = batches[0]
+    if first is None:
+        return None
+    if isinstance(first, tuple | list):
+        return type(first)(_stack_member([b[i] for b in batches], 1) for i in range(len(first)))
+    return _stack_member(batches, 0)
+
+
+def _index_like(idx: np.ndarray, x: Any) -> Any:
+    if _is_torch(x):
+        import torch
+
+        return torch.from_numpy(idx).to(x.device, non_blocking=True)
+    return idx
+
+
+def default_take(pool: Any, sim_idx: np.ndarray, batch_idx: np.ndarray) -> Any:
+    """Gather the states ``(sim_idx[i], batch_idx[i])`` from a pool as one batch."""
+    if pool is None:
+        return None
+    if isinstance(pool, tuple | list):
+        out = []
+        for x in pool:
+            s, b = _index_like(sim_idx, x), _index_like(batch_idx, x)
+            y = x[:, s, b]
+            out.append(y.contiguous() if _is_torch(y) else y)
+        return type(pool)(out)
+    return pool[_index_like(sim_idx, pool), _index_like(batch_idx, pool)]
+
+
+def default_reset_lstm(lstm: Any, mask: np.ndarray) -> Any:
+    """Zero the states of the batch entries where ``mask`` is True (batch in dim 1 inside tuples)."""
+    if lstm is None:
+        return None
+    if isinstance(lstm, tuple | list):
+        return type(lstm)(_zero_rows(x, mask, 1) for x in lstm)
+    return _zero_rows(lstm, mask, 0)
+
+
+def _zero_rows(x: Any, mask: np.ndarray, dim: int) -> Any:
+    shape = [1] * x.ndim
+    shape[dim] = -1
+    if _is_torch(x):
+        return x.masked_fill(_index_like(mask, x).view(shape), 0)
+    return np.where(mask.reshape(shape), np.zeros((), dtype=x.dtype), x)
+
+
+class _GrowingStack:
+    """The default stack, made incremental: the search only ever appends to its list of batches, so
+    each call copies just the new batches into a buffer preallocated for all simulations, instead of
+    re-stacking the whole pool (quadratic in the number of simulations)."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self.filled = 0
+        self.buffer: Any = None
+
+    def __call__(self, batches: Sequence[Any]) -> Any:
+        if batches[0] is None:
+            return None
+        if self.buffer is None:
+            self.buffer = self._allocate(batches[0])
+        for k in range(self.filled, len(batches)):
+            self._write(self.buffer, batches[k], k)
+        self.filled = len(batches)
+        return self._view(self.buffer, self.filled)
+
+    def _allocate(self, x: Any) -> Any:
+        if isinstance(x, tuple | list):
+            return type(x)(self._alloc_member(m, 1) for m in x)
+        return self._alloc_member(x, 0)
+
+    def _alloc_member(self, x: Any, dim: int) -> Any:
+        shape = (*x.shape[:dim], self.capacity, *x.shape[dim:])
+        if _is_torch(x):
+            import torch
+
+            return torch.empty(shape, dtype=x.dtype, device=x.device)
+        x = np.asarray(x)
+        return np.empty(shape, dtype=x.dtype)
+
+    @staticmethod
+    def _write(buffer: Any, x: Any, k: int) -> None:
+        if isinstance(buffer, tuple | list):
+            for buf, m in zip(buffer, x):
+                buf[:, k] = m
+        else:
+            buffer[k] = x
+
+    @staticmethod
+    def _view(buffer: Any, n: int) -> Any:
+        if isinstance(buffer, tuple | list):
+            return type(buffer)(buf[:, :n] for buf in buffer)
+        return buffer[:n]
+
+
+# --------------------------------------------------------------------------------------------------
+# Helpers for callers.
+
+
+def dirichlet_noise(rng: np.random.Generator, batch: int, num_actions: int, alpha: float) -> np.ndarray:
+    """(batch, num_actions) Dirichlet(alpha) samples for the root priors; drawn by the caller so
+    that searches are reproducible from its generator."""
+    return rng.dirichlet(np.full(num_actions, alpha, dtype=np.float64), size=batch)
+
+
+def select_action(visit_counts: np.ndarray, temperature: float, rng: np.random.Generator) -> Any:
+    """Sample actions with probabilities proportional to ``visit_counts ** (1 / temperature)``.
+
+    ``temperature == 0`` takes the most visited action (lowest index among ties). Accepts (A,) counts
+    (returns an int) or (B, A) counts (returns (B,) int64).
+    """
+    counts = np.asarray(visit_counts, dtype=np.float64)
+    single = counts.ndim == 1
+    if single:
+        counts = counts[None]
+    if counts.ndim != 2 or counts.shape[1] == 0:
+        raise DataError(f"visit_counts has shape {np.shape(visit_counts)}; pass (A,) or (B, A) counts")
+    if temperature < 0:
+        raise ConfigError(f"temperature={temperature} must be >= 0")
+    if (counts < 0).any() or not (counts.sum(1) > 0).all():
+        raise DataError("visit_counts must be non-negative with a visit in every row; run a search first")
+    if temperature == 0:
+        actions = counts.argmax(1)
+    else:
+        # In log space so that small temperatures (large powers) cannot overflow.
+        with np.errstate(divide="ignore"):
+            logits = np.log(counts) / temperature
+        p = np.exp(logits - logits.max(1, keepdims=True))
+        cdf = np.cumsum(p, axis=1)
+        u = rng.random(counts.shape[0]) * cdf[:, -1]
+        # The first index whose cdf exceeds u: never one with zero probability.
+        actions = np.minimum((cdf <= u[:, None]).sum(1), counts.shape[1] - 1)
+    actions = actions.astype(np.int64)
+    return int(actions[0]) if single else actions
+
+
+# --------------------------------------------------------------------------------------------------
+# The search.
+
+
+def _softmax(logits: np.ndarray) -> np.ndarray:
+    e = np.exp(logits - logits.max(1, keepdims=True))
+    # cumsum adds left to right, as the reference does, so both give the same bits.
+    return e / np.cumsum(e, axis=1)[:, -1:]
+
+
+def _as_batch(x: Any, name: str, shape: tuple[int, ...]) -> np.ndarray:
+    if _is_torch(x):
+        x = x.detach().cpu().numpy()
+    arr = np.asarray(x, dtype=np.float64)
+    if arr.shape != shape:
+        if arr.size == math.prod(shape):
+            return arr.reshape(shape)
+        raise DataError(f"{name} has shape {arr.shape}, expected {shape}; return one entry per root")
+    return arr
+
+
+def batched_search(
+    root_value: np.ndarray,
+    root_value_prefix: np.ndarray,
+    root_policy_logits: np.ndarray,
+    root_hidden: Any,
+    root_lstm: Any,
+    recurrent_fn: RecurrentFn,
+    config: MCTSConfig,
+    noise: np.ndarray | None = None,
+    stack: Callable[[Sequence[Any]], Any] | None = None,
+    take: Callable[[Any, np.ndarray, np.ndarray], Any] | None = None,
+    reset_lstm: Callable[[Any, np.ndarray], Any] | None = None,
+) -> SearchResult:
+    """Run ``config.num_simulations`` simulations for ``B`` roots at once.
+
+    ``root_value`` is only checked for shape: EfficientZero's search starts the root at value 0 with
+    one visit and never uses the network's root value. ``noise`` is (B, A) Dirichlet samples, None in
+    evaluation. ``stack(batches)`` turns the list of per-simulation state batches (simulation 0 = the
+    roots) into a pool and ``take(pool, sim_idx, batch_idx)`` gathers the leaves' parents from it, once
+    per simulation, for the hidden and for the LSTM states alike; ``reset_lstm(lstm, mask)`` zeroes the
+    LSTM states of the new nodes that start a horizon. The defaults handle torch tensors, numpy arrays
+    and tuples of them (batch in dim 1 inside tuples), and the default stack is incremental.
+    """
+    logits = np.asarray(root_policy_logits, dtype=np.float64)
+    if logits.ndim != 2 or logits.shape[1] == 0:
+        raise DataError(f"root_policy_logits has shape {logits.shape}; pass (B, A) logits")
+    B, A = logits.shape
+    _as_batch(root_value, "root_value", (B,))
+    root_vp = _as_batch(root_value_prefix, "root_value_prefix", (B,))
+    S = config.num_simulations
+    gamma = float(config.discount)
+    c_base, c_init = float(config.pb_c_base), float(config.pb_c_init)
+    horizon = config.lstm_horizon
+
+    M = S + 1  # nodes per tree
+    R = M * B  # rows
+    arangeB = np.arange(B)
+
+    prior = np.empty((R, A))
+    n_child = np.empty((R, A))  # visits of each child edge
+    q_child = np.empty((R, A))  # r + gamma V(child), meaningful where n_child > 0
+    child = np.empty((R, A), dtype=np.int64)  # row of each child, -1 while unexpanded
+    n_node = np.empty(R)
+    w_node = np.empty(R)
+    vp_node = np.empty(R)
+    reset_node = np.empty(R, dtype=bool)
+    r_node = np.empty(R)  # reward against the true parent
+    q_node = np.empty(R)  # the node's own edge value, for the min-max statistics
+    # What selection reads, one gather per depth step: exploration term U, visited Q (0 where
+    # unvisited), unvisited mask, and the mean-Q numerator and denominator (mean Q = (pq + num) / den).
+    width = 3 * A + 2
+    blk = np.empty((R, width))
+    iu, iv, im, iq, idn = slice(0, A), slice(A, 2 * A), slice(2 * A, 3 * A), 3 * A, 3 * A + 1
+    fresh = np.zeros(width)
+    fresh[im] = 1.0
+    fresh[idn] = 1.0
+
+    p0 = _softmax(logits)
+    if noise is not None:
+        nz = np.asarray(noise, dtype=np.float64)
+        if nz.shape != (B, A):
+            raise DataError(f"noise has shape {nz.shape}, expected {(B, A)}; draw it with dirichlet_noise")
+        frac = float(config.root_exploration_fraction)
+        p0 = p0 * (1 - frac) + nz * frac
+    rows0 = slice(0, B)
+    prior[rows0] = p0
+    n_child[rows0] = 0.0
+    q_child[rows0] = 0.0
+    child[rows0] = -1
+    n_node[rows0] = 1.0
+    w_node[rows0] = 0.0
+    vp_node[rows0] = root_vp
+    reset_node[rows0] = False
+    r_node[rows0] = 0.0
+    blk[rows0] = fresh
+
+    # One incremental pool each for the hidden and the LSTM states.
+    stack_h = stack if stack is not None else _GrowingStack(M)
+    stack_l = stack if stack is not None else _GrowingStack(M)
+    take_fn = take if take is not None else default_take
+    reset_fn = reset_lstm if reset_lstm is not None else default_reset_lstm
+    hidden_batches: list[Any] = [root_hidden]
+    lstm_batches: list[Any] = [root_lstm]
+
+    path_rows = np.zeros((M + 1, B), dtype=np.int64)  # row at each depth of the current paths
+    path_acts = np.zeros((M + 1, B), dtype=np.int64)
+    leaf_depth = np.zeros(B, dtype=np.int64)
+    gpow = gamma ** np.arange(M + 2, dtype=np.float64)
+    mn = np.zeros((B, 1))
+    dn = np.ones((B, 1))
+
+    for k in range(1, S + 1):
+        # ---- selection: all roots step down one level at a time; finished roots drop out.
+        cur = arangeB
+        bidx = arangeB
+        pq = np.zeros(B)
+        mn_a, dn_a = mn, dn
+        for j in range(k):
+            g = blk[cur]
+            mq = (pq + g[:, iq]) / g[:, idn]
+            v = g[:, iv] + g[:, im] * mq[:, None]
+            v -= mn_a
+            v /= dn_a
+            np.maximum(v, 0.0, out=v)
+            np.minimum(v, 1.0, out=v)
+            v += g[:, iu]
+            act = v.argmax(1)
+            path_rows[j, bidx] = cur
+            path_acts[j, bidx] = act
+            nxt = child[cur, act]
+            leaf = nxt < 0
+            if leaf.any():
+                leaf_depth[bidx[leaf]] = j + 1
+                keep = ~leaf
+                if not keep.any():
+                    break
+                cur, bidx, pq = nxt[keep], bidx[keep], mq[keep]
+                mn_a, dn_a = mn_a[keep], dn_a[keep]
+            else:
+                cur, pq = nxt, mq
+
+        depth = leaf_depth
+        parent = path_rows[depth - 1, arangeB]
+        action = path_acts[depth - 1, arangeB]
+
+        # ---- expansion: one network call for all leaves.
+        sim_idx, b_idx = parent // B, arangeB
+        hidden = take_fn(stack_h(hidden_batches), sim_idx, b_idx)
+        lstm = take_fn(stack_l(lstm_batches), sim_idx, b_idx)
+        out = recurrent_fn(hidden, lstm, action.copy())
+        value = _as_batch(out.value, "recurrent value", (B,))
+        vp = _as_batch(out.value_prefix, "recurrent value_prefix", (B,))
+        pl = np.asarray(out.policy_logits, dtype=np.float64)
+        if pl.shape != (B, A):
+            raise DataError(f"recurrent policy_logits has shape {pl.shape}, expected {(B, A)}")
+        is_reset = depth % horizon == 0
+        new_lstm = out.lstm
+        if new_lstm is not None and is_reset.any():
+            new_lstm = reset_fn(new_lstm, is_reset)
+        hidden_batches.append(out.hidden)
+        lstm_batches.append(new_lstm)
+
+        rows = slice(k * B, (k + 1) * B)
+        leaf_rows = np.arange(k * B, (k + 1) * B)
+        prior[rows] = _softmax(pl)
+        n_child[rows] = 0.0
+        q_child[rows] = 0.0
+        child[rows] = -1
+        n_node[rows] = 1.0
+        w_node[rows] = value
+        vp_node[rows] = vp
+        reset_node[rows] = is_reset
+        r_node[rows] = np.where(reset_node[parent], vp, vp - vp_node[parent])
+        blk[rows] = fresh
+        child[parent, action] = leaf_rows
+
+        # ---- backpropagation along all paths at once. Node at depth i of root b: pm[i, b].
+        D = int(depth.max())
+        pm = path_rows[: D + 1].copy()
+        pm[depth, arangeB] = leaf_rows
+        ii = np.arange(D + 1)[:, None]
+        on_path = ii <= depth  # (D + 1, B)
+        pm = np.where(on_path, pm, 0)
+        # Backed-up value at depth j: G_j = sum_{i=j+1..d} gamma^(i-j-1) r_i + gamma^(d-j) value,
+        # as a reverse cumulative sum of t_i = gamma^(i-1) r_i (plus gamma^d value at i = d + 1).
+        t = np.zeros((D + 2, B))
+        t[1 : D + 1] = np.where(on_path[1:], r_node[pm[1:]], 0.0) * gpow[:D, None]
+        t[depth + 1, arangeB] = gpow[depth] * value
+        tail = np.cumsum(t[::-1], axis=0)[::-1]
+        inner = ii < depth  # nodes above the leaf
+        up_rows = pm[inner]
+        n_node[up_rows] += 1.0
+        w_node[up_rows] += (tail[1:] / gpow[: D + 1, None])[inner]
+
+        # Edges into every node below the root on the paths (the leaf's included).
+        edge = (ii[:-1] < depth)[:D]
+        e_child = pm[1:][edge]
+        e_parent = pm[:-1][edge]
+        e_act = path_acts[:D][edge]
+        qv = r_node[e_child] + gamma * (w_node[e_child] / n_node[e_child])
+        q_node[e_child] = qv
+        q_child[e_parent, e_act] = qv
+        n_child[e_parent, e_act] += 1.0
+
+        # Refresh what selection reads for the nodes above the leaves.
+        nc = n_child[up_rows]
+        qc = q_child[up_rows]
+        visited = nc > 0
+        upd = np.empty((up_rows.size, width))
+        n_sel = n_node[up_rows] - 1.0
+        pb_c = np.log((n_sel + c_base + 1.0) / c_base) + c_init
+        upd[:, iu] = pb_c[:, None] * (np.sqrt(n_sel)[:, None] / (nc + 1.0)) * prior[up_rows]
+        upd[:, iv] = np.where(visited, qc, 0.0)
+        upd[:, im] = ~visited
+        qsum = np.cumsum(upd[:, iv], axis=1)[:, -1]
+        nvis = visited.sum(1).astype(np.float64)
+        is_root = up_rows < B
+        upd[:, iq] = np.where(is_root, qsum / np.maximum(nvis, 1.0), qsum)
+        upd[:, idn] = np.where(is_root, 1.0, nvis + 1.0)
+        blk[up_rows] = upd
+
+        # ---- tree-global min-max over the non-root nodes 1..k of each root.
+        qs = q_node[B : (k + 1) * B].reshape(k, B)
+        hi, lo = qs.max(0), qs.min(0)
+        delta = hi - lo
+        norm = delta > 0
+        mn = np.where(norm, lo, 0.0)[:, None]
+        dn = np.where(norm, np.maximum(delta, config.min_max_delta), 1.0)[:, None]
+
+    nc0 = n_child[rows0]
+    q_values = np.where(nc0 > 0, q_child[rows0], blk[rows0, iq][:, None])
+    return SearchResult(
+        visit_counts=nc0.astype(np.int64),
+        root_values=w_node[rows0] / n_node[rows0],
+        q_values=q_values,
+    )
