@@ -6,6 +6,7 @@ __version__ = "0.1.0"
 
 from .adapter import ActionAdapter
 from .config import FICCConfig, ObsConfig
+from .envs import make_env
 from .errors import FICCError
 from .model import FICCLoss, FICCModel, LatentAction
 from .registry import list_models, load
@@ -21,6 +22,7 @@ __all__ = [
     "__version__",
     "list_models",
     "load",
+    "make_env",
 ]
 
 
