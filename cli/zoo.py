@@ -37,6 +37,21 @@ def register(subparsers: Any) -> None:
     p.add_argument("--name", help="registry name to print in the registry line (default: the repo name)")
     p.set_defaults(func=run_push)
 
+    p = subparsers.add_parser(
+        "register", help="add a checkpoint to a registry.json, pinning its files by sha256"
+    )
+    p.add_argument("checkpoint", type=Path, help="checkpoint directory")
+    p.add_argument("--name", required=True, help="registry name, e.g. ficc-tiny-breakout")
+    p.add_argument("--game", action="append", required=True, metavar="ENV_ID", help="env id (repeatable)")
+    p.add_argument(
+        "--registry", type=Path, help="registry file (default: the bundled checkpoints/registry.json)"
+    )
+    p.add_argument("--description", default="", help="one line for `ficc list`")
+    p.add_argument("--hub", metavar="ORG/REPO@SHA", help="also pin a Hub copy (a 40-hex commit sha)")
+    p.add_argument("--tag", help="the tag of the Hub copy, for people (the sha is what is loaded)")
+    p.add_argument("--no-bundle", action="store_true", help="do not copy the weights beside the registry")
+    p.set_defaults(func=run_register)
+
 
 def _remote_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--registry-dir", type=Path, help="use this directory registry instead of the Hub")
@@ -208,4 +223,33 @@ def run_push(args: argparse.Namespace) -> int:
     print(f"pull it: ficc pull {ref}{extra}")
     print("registry line (add to the 'models' list of a registry.json):")
     print(result.registry_line(args.name))
+    return 0
+
+
+def run_register(args: argparse.Namespace) -> int:
+    from ficc_zoo.errors import ConfigError
+    from ficc_zoo.hub import parse_model_id
+    from ficc_zoo.registry import HubLocation, bundled_registry_path, register_model
+
+    hub = None
+    if args.hub:
+        repo_id, rev = parse_model_id(args.hub)
+        if rev is None:
+            raise ConfigError("--hub needs ORG/REPO@<40-hex commit sha>; `ficc push` prints it")
+        hub = HubLocation.from_dict({"repo_id": repo_id, "revision": rev, "tag": args.tag}, "--hub")
+    registry = args.registry or bundled_registry_path()
+    entry = register_model(
+        registry,
+        args.checkpoint,
+        args.name,
+        games=args.game,
+        description=args.description,
+        hub=hub,
+        bundle=not args.no_bundle,
+    )
+    print(f"registered {entry.name} in {registry}")
+    for line in entry.locations():
+        print(f"  {line}")
+    for fname, digest in sorted(entry.files.items()):
+        print(f"  {fname:20s} sha256 {digest}")
     return 0

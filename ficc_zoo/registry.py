@@ -286,6 +286,59 @@ def get_entry(name: str) -> ModelEntry | None:
     return None
 
 
+def register_model(
+    registry: str | Path,
+    checkpoint_dir: str | Path,
+    name: str,
+    *,
+    games: list[str],
+    description: str = "",
+    training: dict[str, Any] | None = None,
+    hub: HubLocation | None = None,
+    bundle: bool = True,
+) -> ModelEntry:
+    """Add (or replace) ``name`` in a registry file, pinning every file of ``checkpoint_dir`` by sha256.
+
+    With ``bundle`` the checkpoint is copied beside the registry as ``<registry folder>/<name>/`` (a
+    no-op when it already lives there), which is how models ship inside the wheel.
+    """
+    import shutil
+
+    from .checkpoint import load_checkpoint, sha256_file
+    from .hub import CHECKPOINT_FILES, infer_preset
+    from .io import atomic_dir, atomic_write_json
+
+    registry = Path(registry)
+    src = Path(checkpoint_dir)
+    _check_name(name, str(registry))
+    load_checkpoint(src)  # only register what loads
+    if bundle and src.resolve() != (registry.parent / name).resolve():
+        with atomic_dir(registry.parent / name) as tmp:
+            for fname in CHECKPOINT_FILES:
+                if (src / fname).is_file():
+                    shutil.copyfile(src / fname, tmp / fname)
+        src = registry.parent / name
+    metrics = read_json_file(src, "metrics.json") or {}
+    raw: dict[str, Any] = {
+        "name": name,
+        "games": list(games),
+        "preset": infer_preset(src),
+        "description": description,
+        "training": training if training is not None else dict(metrics.get("training", {}) or {}),
+        "metrics": metrics,
+        "files": {f: sha256_file(src / f) for f in CHECKPOINT_FILES if (src / f).is_file()},
+    }
+    if bundle:
+        raw["bundled"] = name
+    if hub is not None:
+        raw["hub"] = hub.to_dict()
+    entry = ModelEntry.from_dict(raw, origin=registry.resolve())
+    models = [e.to_dict() for e in read_registry(registry)] if registry.is_file() else []
+    models = [m for m in models if m["name"] != name] + [entry.to_dict()]
+    atomic_write_json(registry, {"format": REGISTRY_FORMAT, "models": models})
+    return entry
+
+
 @dataclass(frozen=True)
 class Resolved:
     """A verified checkpoint directory and where it came from."""
@@ -473,6 +526,7 @@ __all__ = [
     "load",
     "load_adapter",
     "read_registry",
+    "register_model",
     "registry_paths",
     "resolve",
     "resolve_source",

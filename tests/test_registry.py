@@ -252,3 +252,24 @@ def test_cli_push_pull_info_list_through_a_directory_registry(
     assert err.startswith("error: revision 'v2'") and err.count("\n") == 1
     assert main(["info", "no-such-model"]) == 2
     assert "unknown model" in capsys.readouterr().err
+
+
+def test_register_bundles_a_checkpoint_and_replaces_its_entry(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    registry = tmp_path / "zoo" / "registry.json"
+    monkeypatch.setenv(ENV_EXTRA_REGISTRIES, str(registry))
+    first = tiny_checkpoint(tmp_path / "first", seed=5, metrics=METRICS)
+    cmd = ["register", str(first), "--name", "ficc-new", "--game", GAME, "--registry", str(registry)]
+    assert main(cmd) == 0
+    assert "bundled:" in capsys.readouterr().out
+    assert same_weights(ficc_zoo.load("ficc-new"), FICCModel.from_pretrained(first))
+
+    second = tiny_checkpoint(tmp_path / "second", seed=6)
+    hub = f"org/ficc-new@{'a' * 40}"
+    assert main([*cmd[:1], str(second), *cmd[2:], "--hub", hub, "--tag", "v2"]) == 0
+    (entry,) = read_registry(registry)
+    assert entry.hub is not None and entry.hub.tag == "v2" and entry.metrics == {}
+    assert same_weights(ficc_zoo.load("ficc-new"), FICCModel.from_pretrained(second))
+    assert main([*cmd, "--hub", "org/ficc-new@v2"]) == 2
+    assert "40-hex" in capsys.readouterr().err
