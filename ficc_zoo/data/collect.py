@@ -57,7 +57,17 @@ class CollectEnv:
 
     def frame(self, obs: Any) -> np.ndarray:
         # AtariPreprocessing at the raw size returns the max-pooled RGB screen itself.
-        return np.asarray(obs if self.is_ale else self.env.render(), dtype=np.uint8)
+        if self.is_ale:
+            return np.asarray(obs, dtype=np.uint8)
+        import gymnasium as gym
+
+        try:
+            frame = self.env.render()
+        except gym.error.Error as e:
+            raise EnvError(f"cannot render {self.env.spec.id if self.env.spec else self.env}: {e}") from None
+        if not isinstance(frame, np.ndarray) or frame.ndim != 3:
+            raise EnvError(f"{self.env} does not render rgb_array frames; ficc collect records pixels")
+        return np.asarray(frame, dtype=np.uint8)
 
 
 def make_env(env_id: str, noop_max: int = 30) -> CollectEnv:

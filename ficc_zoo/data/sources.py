@@ -289,9 +289,13 @@ def _validate_frames(arr: np.ndarray, path: Path) -> np.ndarray:
     if arr.dtype == np.uint8:
         return arr
     if np.issubdtype(arr.dtype, np.floating):
-        lo, hi = float(np.nanmin(arr)), float(np.nanmax(arr))
-        if bool(np.isnan(arr).any()):
-            raise DataError(f"{path} contains NaN values; fix or drop those frames before ingesting")
+        lo, hi = np.inf, -np.inf
+        # In blocks, so a memory-mapped array of many GB is checked without loading it whole.
+        for k in range(0, len(arr), 1024):
+            block = np.asarray(arr[k : k + 1024])
+            if not np.isfinite(block).all():
+                raise DataError(f"{path} contains NaN or infinite values; fix or drop those frames first")
+            lo, hi = min(lo, float(block.min())), max(hi, float(block.max()))
         if lo < 0.0 or hi > 1.0:
             raise DataError(
                 f"{path} holds floats in [{lo:g}, {hi:g}]; float frames must lie in [0, 1] "

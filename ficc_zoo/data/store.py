@@ -57,6 +57,8 @@ class FrameStore:
         self._starts = np.array([s["start"] for s in meta["shards"]], dtype=np.int64)
         self._shards: list[np.ndarray] = []
         self.labels: dict[str, np.ndarray] | None = None
+        #: True when :func:`ingest` found this store already built from the same footage and settings.
+        self.reused = False
         self._load()
 
     # -- opening ---------------------------------------------------------------------------------
@@ -390,7 +392,11 @@ def ingest(
     key = store_key(source_fingerprint(src), obs, crop, opts, max_frames)
     existing = read_store_meta(out) if out.is_dir() else None
     if existing is not None and existing.get("key") == key:
-        return FrameStore.open(out)
+        store = FrameStore.open(out)
+        store.reused = True
+        # Same frames; the caller's stack / skip are how it wants to view them.
+        store.obs = obs
+        return store
     if out.exists() and not overwrite and (existing is not None or any(out.iterdir())):
         what = "a store of other footage or settings" if existing is not None else "other files"
         raise DataError(f"{out} holds {what}; choose another --out or pass --overwrite to replace it")
@@ -469,6 +475,7 @@ def open_dataset(
     if meta is not None:
         store = FrameStore.open(p)
         check_compatible(store, obs)
+        store.obs = obs
         return store
     src = detect_source(p)
     opts = _source_options(
