@@ -577,11 +577,11 @@ class ResolvedModel:
     run_dir: Path | None
 
 
-_PREFERRED_CHECKPOINTS = ("best", "final", "last", "latest")
+_PREFERRED_CHECKPOINTS = ("final", "best", "last", "latest")
 
 
 def find_checkpoint(path: Path) -> Path | None:
-    """The checkpoint inside ``path``: itself, or in a run directory the best / final / newest one."""
+    """The checkpoint inside ``path``: itself, or in a run directory final/ (else best/, else the newest)."""
     from .checkpoint import CONFIG_NAME, WEIGHTS_NAME
 
     if (path / CONFIG_NAME).is_file():

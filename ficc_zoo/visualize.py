@@ -237,39 +237,49 @@ def read_metrics_jsonl(path: str | Path) -> list[dict[str, Any]]:
     return records
 
 
-def training_curves_figure(records: list[dict[str, Any]]) -> Figure:
-    """One panel per numeric key of the records against ``step`` (log scale where the values allow)."""
-    plt = _pyplot()
-    keys = sorted(
-        {
-            k
-            for r in records
-            for k, v in r.items()
-            if k != "step" and isinstance(v, (int, float)) and not isinstance(v, bool)
-        }
-    )
-    if not keys:
-        raise DataError("metrics.jsonl has no numeric series besides 'step'; nothing to plot")
-    cols = min(3, len(keys))
-    rows = math.ceil(len(keys) / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.0 * cols, 2.6 * rows), squeeze=False)
-    for ax, key in zip(axes.ravel(), keys):
-        pts = [
-            (r["step"], r[key])
-            for r in records
-            if isinstance(r.get(key), (int, float)) and math.isfinite(r[key])
-        ]
-        if not pts:
+def _series(records: list[dict[str, Any]]) -> dict[str, dict[str, list[tuple[float, float]]]]:
+    """{panel: {line: [(step, value)]}}: ``train/total`` and ``val/total`` share the panel ``total``."""
+    panels: dict[str, dict[str, list[tuple[float, float]]]] = {}
+    for rec in records:
+        if "event" in rec:  # start / stop markers carry counts, not curves
             continue
-        steps, values = zip(*pts)
-        ax.plot(steps, values, marker="." if len(pts) < 50 else None, linewidth=1.2)
-        if min(values) > 0 and max(values) / min(values) > 30:
+        for key, value in rec.items():
+            if key == "step" or isinstance(value, bool) or not isinstance(value, (int, float)):
+                continue
+            if not math.isfinite(value):
+                continue
+            line, _, panel = key.rpartition("/")
+            panels.setdefault(panel, {}).setdefault(line or panel, []).append(
+                (float(rec["step"]), float(value))
+            )
+    return panels
+
+
+def training_curves_figure(records: list[dict[str, Any]]) -> Figure:
+    """One panel per logged quantity against ``step``; train / val series of a quantity share a panel."""
+    plt = _pyplot()
+    panels = _series(records)
+    if not panels:
+        raise DataError("metrics.jsonl has no numeric series besides 'step'; nothing to plot")
+    names = sorted(panels)
+    cols = min(3, len(names))
+    rows = math.ceil(len(names) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.0 * cols, 2.6 * rows), squeeze=False)
+    for ax, name in zip(axes.ravel(), names):
+        values_all: list[float] = []
+        for line, pts in sorted(panels[name].items()):
+            steps, values = zip(*pts)
+            values_all += values
+            ax.plot(steps, values, marker="." if len(pts) < 50 else None, linewidth=1.2, label=line)
+        if min(values_all) > 0 and max(values_all) / min(values_all) > 30:
             ax.set_yscale("log")
-        ax.set_title(key, fontsize=9)
+        if len(panels[name]) > 1:
+            ax.legend(fontsize=7)
+        ax.set_title(name, fontsize=9)
         ax.set_xlabel("step", fontsize=8)
         ax.grid(alpha=0.3)
         ax.tick_params(labelsize=7)
-    for ax in axes.ravel()[len(keys) :]:
+    for ax in axes.ravel()[len(names) :]:
         ax.axis("off")
     fig.suptitle("Training curves (metrics.jsonl)", fontsize=10)
     fig.tight_layout()

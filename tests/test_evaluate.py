@@ -166,9 +166,9 @@ def test_cli_visualize_writes_every_figure(
     ckpt = model.save_pretrained(tmp_path / "ckpt")
     run = tmp_path / "run"
     run.mkdir()
-    lines = [
-        json.dumps({"step": s, "total": 5.0 / (s + 1), "perplexity": 1.0 + s / 10}) for s in range(0, 50, 5)
-    ]
+    lines = [json.dumps({"step": 0, "event": "start", "parameters": 1000})]
+    lines += [json.dumps({"step": s, "train/total": 5.0 / s, "lr": 0.02}) for s in range(5, 50, 5)]
+    lines += [json.dumps({"step": s, "val/total": 6.0 / s}) for s in range(10, 50, 20)]
     (run / "metrics.jsonl").write_text("\n".join(lines) + '\n{"step": 5')  # a truncated last line
     out = tmp_path / "figs"
     assert main(["visualize", str(ckpt), "--data", str(recording), "--out", str(out), "--run", str(run)]) == 0
