@@ -40,7 +40,13 @@ def _mm(x: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 class ToyModel:
     def __init__(
-        self, seed: int, num_actions: int, dim: int = 6, lstm_dim: int = 4, logit_scale: float = 2.0
+        self,
+        seed: int,
+        num_actions: int,
+        dim: int = 6,
+        lstm_dim: int = 4,
+        logit_scale: float = 2.0,
+        value_scale: float = 1.0,
     ):
         rng = np.random.default_rng(seed)
         self.A = num_actions
@@ -51,6 +57,7 @@ class ToyModel:
         self.w_r = rng.normal(size=(lstm_dim, 1))
         self.w_p = rng.normal(size=(dim, num_actions)) * logit_scale
         self.dim, self.lstm_dim = dim, lstm_dim
+        self.value_scale = value_scale
 
     def step(
         self, hidden: np.ndarray, h: np.ndarray, c: np.ndarray, actions: np.ndarray
@@ -58,8 +65,8 @@ class ToyModel:
         nh = np.tanh(_mm(hidden, self.w_h) + self.emb[actions])
         nc = 0.6 * c + np.tanh(_mm(nh, self.w_c))
         nhl = np.tanh(nc) + 0.3 * h
-        value = 3.0 * np.tanh(_mm(nh, self.w_v))[:, 0]
-        vp = 2.0 * _mm(nhl, self.w_r)[:, 0]
+        value = 3.0 * self.value_scale * np.tanh(_mm(nh, self.w_v))[:, 0]
+        vp = 2.0 * self.value_scale * _mm(nhl, self.w_r)[:, 0]
         logits = _mm(nh, self.w_p)
         return value, vp, logits, nh, nhl, nc
 
@@ -235,26 +242,28 @@ def _roots(model: ToyModel, B: int, seed: int) -> tuple[np.ndarray, np.ndarray, 
     rng = np.random.default_rng(seed + 1000)
     hidden = rng.normal(size=(B, model.dim))
     lstm = (rng.normal(size=(1, B, model.lstm_dim)), rng.normal(size=(1, B, model.lstm_dim)))
-    vp = rng.normal(size=B)
+    vp = rng.normal(size=B) * model.value_scale
     logits = rng.normal(size=(B, model.A)) * 2.0
     return vp, logits, hidden, lstm
 
 
 CASES = [
-    # (seed, B, A, simulations, horizon, noise, logit scale)
-    (0, 4, 18, 50, 5, True, 2.0),
-    (1, 6, 5, 40, 2, False, 2.0),
-    (2, 3, 3, 50, 3, True, 6.0),
-    (3, 8, 7, 30, 5, False, 8.0),
-    (4, 1, 2, 25, 1, True, 1.0),
+    # (seed, B, A, simulations, horizon, noise, logit scale, value scale)
+    (0, 4, 18, 50, 5, True, 2.0, 1.0),
+    (1, 6, 5, 40, 2, False, 2.0, 1.0),
+    (2, 3, 3, 50, 3, True, 6.0, 1.0),
+    (3, 8, 7, 30, 5, False, 8.0, 1.0),
+    (4, 1, 2, 25, 1, True, 1.0, 1.0),
+    # Values spread less than min_max_delta: the denominator floor decides.
+    (5, 5, 6, 40, 5, False, 2.0, 0.001),
 ]
 
 
-@pytest.mark.parametrize(("seed", "B", "A", "sims", "horizon", "use_noise", "scale"), CASES)
+@pytest.mark.parametrize(("seed", "B", "A", "sims", "horizon", "use_noise", "scale", "vscale"), CASES)
 def test_visit_counts_match_per_node_reference(
-    seed: int, B: int, A: int, sims: int, horizon: int, use_noise: bool, scale: float
+    seed: int, B: int, A: int, sims: int, horizon: int, use_noise: bool, scale: float, vscale: float
 ) -> None:
-    model = ToyModel(seed, A, logit_scale=scale)
+    model = ToyModel(seed, A, logit_scale=scale, value_scale=vscale)
     cfg = MCTSConfig(num_simulations=sims, lstm_horizon=horizon)
     vp, logits, hidden, lstm = _roots(model, B, seed)
     rng = np.random.default_rng(seed)
