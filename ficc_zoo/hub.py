@@ -299,21 +299,32 @@ def _looks_like_env_id(key: str) -> bool:
     return bool(re.match(r"^[A-Za-z0-9/_.-]+-v\d+$", key))
 
 
-def eval_results(metrics: dict[str, Any], games: list[str], limit: int = 40) -> list[Any]:
-    """``model-index`` entries from ``metrics.json``: per env id if keyed by env ids, else for the games."""
-    from huggingface_hub import EvalResult
+#: Bookkeeping in ``ficc evaluate`` results that is not a score (sizes, settings, timings).
+_NOT_SCORES = frozenset(
+    {"settings", "seconds", "transitions", "train_transitions", "test_transitions", "num_actions"}
+    | {"mapping", "data", "num_codes", "training"}
+)
 
-    per_game: dict[str, Any] = {}
+
+def _per_game(metrics: dict[str, Any]) -> dict[str, Any]:
+    """Results per game: ``evaluation.<game>`` (``ficc evaluate``), ``games.<env id>``, or env-id keys."""
+    evaluation = metrics.get("evaluation")
+    if isinstance(evaluation, dict) and evaluation:
+        return {k: v for k, v in evaluation.items() if isinstance(v, dict)}
     nested = metrics.get("games")
     source: dict[str, Any] = nested if isinstance(nested, dict) else metrics
-    for key, value in source.items():
-        if _looks_like_env_id(key) and isinstance(value, dict):
-            per_game[key] = value
-    if not per_game and games:
-        per_game = {games[0] if len(games) == 1 else "multi-game": metrics}
+    # Training losses at the top level (what `ficc pretrain` writes) are not evaluation results.
+    return {k: v for k, v in source.items() if _looks_like_env_id(k) and isinstance(v, dict)}
+
+
+def eval_results(metrics: dict[str, Any], limit: int = 40) -> list[Any]:
+    """``model-index`` entries from ``metrics.json``, one dataset per game, scalar scores only."""
+    from huggingface_hub import EvalResult
+
     results = []
-    for env_id, values in per_game.items():
-        for metric, value in _numeric_leaves(values)[:limit]:
+    for env_id, values in _per_game(metrics).items():
+        scores = {k: v for k, v in values.items() if k not in _NOT_SCORES}
+        for metric, value in _numeric_leaves(scores)[:limit]:
             results.append(
                 EvalResult(
                     task_type="reinforcement-learning",
@@ -339,8 +350,9 @@ def _games_of(directory: Path, games: list[str] | None) -> list[str]:
                 found.append(data[key])
         if isinstance(data.get("games"), list):
             found += [g for g in data["games"] if isinstance(g, str)]
-        elif isinstance(data.get("games"), dict):
-            found += [g for g in data["games"] if _looks_like_env_id(g)]
+        for key in ("games", "evaluation"):
+            if isinstance(data.get(key), dict):
+                found += [g for g in data[key] if _looks_like_env_id(g)]
     return list(dict.fromkeys(found))
 
 
@@ -367,7 +379,7 @@ def build_card(directory: str | Path, repo_id: str, games: list[str] | None = No
         tags=tags,
         license="mit",
         model_name=repo_id.split("/")[-1],
-        eval_results=eval_results(metrics, games) or None,
+        eval_results=eval_results(metrics) or None,
     )
     card_path = directory / CARD_NAME
     if card_path.is_file():

@@ -219,6 +219,16 @@ def test_card_metadata_is_regenerated_over_the_run_prose(tmp_path: Path) -> None
     assert results[0]["dataset"]["type"] == GAME
     assert "Trained on my laptop." in card.text and "stale" not in str(card)
 
+    # The layout `ficc evaluate` writes: evaluation.<game> with bookkeeping beside the scores.
+    evaluated = {
+        "evaluation": {GAME: {"game": GAME, "seconds": 9.0, "settings": {"seed": 1}, **METRICS[GAME]}}
+    }
+    run2 = tiny_checkpoint(tmp_path / "run2", metrics=evaluated)
+    data = build_card(run2, "org/x").data.to_dict()
+    assert GAME in data["tags"]  # the game is found in metrics.json when not given
+    (result,) = data["model-index"][0]["results"]
+    assert {m["type"] for m in result["metrics"]} == set(values)
+
 
 def test_cli_push_pull_info_list_through_a_directory_registry(
     tmp_path: Path, team_registry: Path, capsys: pytest.CaptureFixture[str]
