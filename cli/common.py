@@ -44,5 +44,7 @@ def device(text: str) -> str:
     except RuntimeError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a torch device; use cpu or cuda") from None
     if dev.type == "cuda" and not torch.cuda.is_available():
-        raise argparse.ArgumentTypeError("--device cuda was given but CUDA is not available; use --device cpu")
+        raise argparse.ArgumentTypeError(
+            "--device cuda was given but CUDA is not available; use --device cpu"
+        )
     return text

@@ -34,7 +34,8 @@ def _extend_path_for_source_checkout() -> None:
 
     here = Path(__file__).resolve().parent
     root = here.parent
-    if not (here / "cli").exists() and (root / "cli" / "main.py").is_file() and (root / "pyproject.toml").is_file():
+    in_checkout = (root / "cli" / "main.py").is_file() and (root / "pyproject.toml").is_file()
+    if in_checkout and not (here / "cli").exists():
         __path__.append(str(root))
 
 

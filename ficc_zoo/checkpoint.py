@@ -80,15 +80,27 @@ def read_config(directory: str | Path) -> FICCConfig:
     directory = Path(directory)
     path = directory / CONFIG_NAME
     if not directory.is_dir():
-        raise CheckpointError(f"{directory} is not a checkpoint directory; pass a folder holding {CONFIG_NAME}")
+        raise CheckpointError(
+            f"{directory} is not a checkpoint directory; pass a folder holding {CONFIG_NAME}"
+        )
     if not path.is_file():
-        raise CheckpointError(f"{directory} has no {CONFIG_NAME}; it is not a FICC checkpoint (or is incomplete)")
+        raise CheckpointError(
+            f"{directory} has no {CONFIG_NAME}; it is not a FICC checkpoint (or is incomplete)"
+        )
     try:
         raw = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise CheckpointError(f"{path} is not valid JSON ({e.__class__.__name__}); re-download the checkpoint") from None
-    if not isinstance(raw, dict) or raw.get("model_type") != MODEL_TYPE or not isinstance(raw.get("config"), dict):
-        raise CheckpointError(f"{path} is not a FICC config (model_type != 'ficc'); point to a ficc-zoo checkpoint")
+        raise CheckpointError(
+            f"{path} is not valid JSON ({e.__class__.__name__}); re-download the checkpoint"
+        ) from None
+    if (
+        not isinstance(raw, dict)
+        or raw.get("model_type") != MODEL_TYPE
+        or not isinstance(raw.get("config"), dict)
+    ):
+        raise CheckpointError(
+            f"{path} is not a FICC config (model_type != 'ficc'); point to a ficc-zoo checkpoint"
+        )
     try:
         return FICCConfig.from_dict(raw["config"])
     except FICCError as e:
@@ -117,7 +129,9 @@ def load_state(directory: str | Path) -> dict[str, torch.Tensor]:
 
     path = Path(directory) / WEIGHTS_NAME
     if not path.is_file():
-        raise CheckpointError(f"{Path(directory)} has no {WEIGHTS_NAME}; the checkpoint is incomplete, re-download it")
+        raise CheckpointError(
+            f"{Path(directory)} has no {WEIGHTS_NAME}; the checkpoint is incomplete, re-download it"
+        )
     try:
         return load_file(str(path))
     except (SafetensorError, OSError, ValueError, RuntimeError) as e:

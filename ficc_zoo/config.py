@@ -159,7 +159,14 @@ class FICCConfig:
         for name in ("repr_blocks", "dyn_blocks"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}={getattr(self, name)} must be >= 0")
-        for name in ("vq_weight", "commitment", "consistency_weight", "obs_weight", "diff_weight", "state_l1"):
+        for name in (
+            "vq_weight",
+            "commitment",
+            "consistency_weight",
+            "obs_weight",
+            "diff_weight",
+            "state_l1",
+        ):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}={getattr(self, name)} must be >= 0")
         if self.lag_input not in ("concat", "sum"):
@@ -277,7 +284,9 @@ def parse_override(text: str) -> tuple[str, Any]:
         else:
             value = raw
     except ValueError:
-        raise ConfigError(f"override {key}={raw!r} has the wrong type; expected {type(default).__name__}") from None
+        raise ConfigError(
+            f"override {key}={raw!r} has the wrong type; expected {type(default).__name__}"
+        ) from None
     return key, value
 
 

@@ -34,7 +34,7 @@ class LatentAction:
 
     #: Code index in [0, K) (argmin distance; for LAG-D the nearest code is still reported).
     code: Tensor
-    #: The latent action fed to D: the quantised embedding (straight-through) or z_e for LAG-D.
+    #: The latent action fed to D: the codebook embedding e_code, or z_e for LAG-D.
     embedding: Tensor
     #: The pre-quantisation LAG output z_e.
     pre_quant: Tensor
@@ -58,7 +58,17 @@ class FICCLoss:
 
     def scalars(self) -> dict[str, float]:
         """Loss terms as floats, for logging."""
-        names = ("total", "consistency", "obs", "diff", "vq", "codebook", "commitment", "state_l1", "perplexity")
+        names = (
+            "total",
+            "consistency",
+            "obs",
+            "diff",
+            "vq",
+            "codebook",
+            "commitment",
+            "state_l1",
+            "perplexity",
+        )
         return {n: float(getattr(self, n).detach()) for n in names}
 
 
@@ -105,7 +115,9 @@ class LatentActionGenerator(nn.Module):
         self.conv_out = conv3x3(c, config.lag_planes)
         self.bn_out = nn.BatchNorm2d(config.lag_planes, momentum=m)
         self.fc = nn.Linear(config.lag_planes * s * s, config.code_dim)
-        self.norm = nn.BatchNorm1d(config.code_dim, affine=False, momentum=m) if config.lag_output_norm else None
+        self.norm = (
+            nn.BatchNorm1d(config.code_dim, affine=False, momentum=m) if config.lag_output_norm else None
+        )
 
     def forward(self, state: Tensor, next_state: Tensor) -> Tensor:
         if self.mode == "concat":
@@ -137,7 +149,9 @@ class FICCModel(nn.Module):
         self.config = config
         c, s, m = config.channels, config.state_size, config.bn_momentum
         frame_ch = config.obs.frame_channels
-        self.representation = Representation(config.obs.channels, c, config.stem_channels, config.repr_blocks, m)
+        self.representation = Representation(
+            config.obs.channels, c, config.stem_channels, config.repr_blocks, m
+        )
         self.dynamics = Dynamics(c, config.code_dim, config.dyn_blocks, m)
         self.lag = LatentActionGenerator(config)
         self.vq = VectorQuantizer(config.num_codes, config.code_dim)
@@ -147,7 +161,15 @@ class FICCModel(nn.Module):
         )
         diff_out = 2 * frame_ch if config.diff_decoder == "multiscale" else frame_ch
         self.diff_decoder = (
-            Decoder(c + config.code_dim, diff_out, config.decoder_channels, s, size, m)
+            Decoder(
+                c + config.code_dim,
+                diff_out,
+                config.decoder_channels,
+                s,
+                size,
+                m,
+                multiscale=config.diff_decoder == "multiscale",
+            )
             if config.diff_weight > 0
             else None
         )
@@ -193,8 +215,9 @@ class FICCModel(nn.Module):
         """LAG(s_t, s_{t+1}): code index, latent action fed to D, and pre-quantisation z_e."""
         z_e = self.lag(state, next_state)
         if self.config.quantize:
-            z_q, codes, _, _ = self.vq(z_e)
-            return LatentAction(code=codes, embedding=z_q, pre_quant=z_e)
+            # The exact codebook vector e_k (the objective uses the straight-through z_e + sg[e - z_e]).
+            codes = self.vq.nearest(z_e)
+            return LatentAction(code=codes, embedding=self.vq.codebook(codes), pre_quant=z_e)
         return LatentAction(code=self.vq.nearest(z_e), embedding=z_e, pre_quant=z_e)
 
     def predict(self, state: Tensor, latent_embedding: Tensor) -> Tensor:
@@ -324,7 +347,7 @@ class FICCModel(nn.Module):
     def _multiscale_diff_loss(self, d_in: Tensor, delta: Tensor) -> Tensor:
         """Released-code difference loss: brightened / darkened maps, BCE at every decoder scale."""
         assert self.diff_decoder is not None
-        outs = self.diff_decoder(d_in, all_scales=True)
+        outs = self.diff_decoder(d_in)
         full = outs[-1].shape[-1]
         target = torch.cat([delta.clamp(0, 1), (-delta).clamp(0, 1)], 1)
         pad = full - target.shape[-1]

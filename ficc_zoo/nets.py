@@ -61,7 +61,9 @@ class Representation(nn.Module):
     def __init__(self, in_ch: int, channels: int, stem_ch: int, blocks: int, bn_momentum: float = 0.1):
         super().__init__()
         self.downsample = DownSample(in_ch, channels, stem_ch, bn_momentum)
-        self.blocks = nn.Sequential(*[ResidualBlock(channels, bn_momentum=bn_momentum) for _ in range(blocks)])
+        self.blocks = nn.Sequential(
+            *[ResidualBlock(channels, bn_momentum=bn_momentum) for _ in range(blocks)]
+        )
 
     def forward(self, obs: Tensor) -> Tensor:
         return self.blocks(self.downsample(obs))
@@ -79,7 +81,9 @@ class Dynamics(nn.Module):
         self.action_planes = action_planes
         self.conv = conv3x3(channels + action_planes, channels)
         self.bn = nn.BatchNorm2d(channels, momentum=bn_momentum)
-        self.blocks = nn.Sequential(*[ResidualBlock(channels, bn_momentum=bn_momentum) for _ in range(blocks)])
+        self.blocks = nn.Sequential(
+            *[ResidualBlock(channels, bn_momentum=bn_momentum) for _ in range(blocks)]
+        )
 
     def forward(self, state: Tensor, action_planes: Tensor) -> Tensor:
         x = torch.cat([state, action_planes], dim=1)
@@ -91,14 +95,22 @@ class Decoder(nn.Module):
     """Transposed-conv decoder (Appendix D.1): stride-2 upsampling stages with BN + ReLU, then a conv.
 
     Upsamples the S x S state by 2 per stage until it covers the frame (callers crop to the frame).
-    ``forward`` returns logits at every scale, coarse to fine, so multi-scale losses can use them.
+    With ``multiscale`` there is an output head at every stage, for the released code's multi-scale loss.
     """
 
-    def __init__(self, in_ch: int, out_ch: int, width: int, state_size: int, out_size: int, bn_momentum: float):
+    def __init__(
+        self,
+        in_ch: int,
+        out_ch: int,
+        width: int,
+        state_size: int,
+        out_size: int,
+        bn_momentum: float,
+        multiscale: bool = False,
+    ):
         super().__init__()
         self.out_size = out_size
         stages: list[nn.Module] = []
-        heads: list[nn.Module] = []
         size, ch = state_size, in_ch
         while size < out_size:
             stages.append(
@@ -108,21 +120,22 @@ class Decoder(nn.Module):
                     nn.ReLU(inplace=True),
                 )
             )
-            heads.append(nn.Conv2d(width, out_ch, kernel_size=3, padding=1))
             size, ch = size * 2, width
         if not stages:
             raise ValueError("decoder needs out_size > state_size")
         self.stages = nn.ModuleList(stages)
-        self.heads = nn.ModuleList(heads)
+        # A multi-scale loss reads an output at every stage; otherwise only the finest one exists.
+        n_heads = len(stages) if multiscale else 1
+        self.heads = nn.ModuleList(nn.Conv2d(width, out_ch, kernel_size=3, padding=1) for _ in range(n_heads))
 
-    def forward(self, x: Tensor, all_scales: bool = False) -> list[Tensor]:
+    def forward(self, x: Tensor) -> list[Tensor]:
+        """Logits at every scale that has a head, coarse to fine (one entry unless multi-scale)."""
         outs: list[Tensor] = []
-        last = len(self.stages) - 1
-        for i, (stage, head) in enumerate(zip(self.stages, self.heads)):
+        first_head = len(self.stages) - len(self.heads)
+        for i, stage in enumerate(self.stages):
             x = stage(x)
-            # Only the finest head is used unless a multi-scale loss asks for all of them.
-            if all_scales or i == last:
-                outs.append(head(x))
+            if i >= first_head:
+                outs.append(self.heads[i - first_head](x))
         return outs
 
 
