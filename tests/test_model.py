@@ -73,9 +73,9 @@ def test_public_methods_shapes(preset: str) -> None:
         assert model.predict(s, la.embedding).shape == s.shape
         img = model.decode_observation(s)
         assert img.shape == (3, cfg.obs.frame_channels, cfg.obs.height, cfg.obs.width)
-        assert 0 <= img.min() and img.max() <= 1
+        assert img.min() >= 0 and img.max() <= 1
         diff = model.decode_difference(s, la.embedding)
-        assert diff.shape == img.shape and -1 <= diff.min() and diff.max() <= 1
+        assert diff.shape == img.shape and diff.min() >= -1 and diff.max() <= 1
     with pytest.raises(EnvError, match="observation shape"):
         model.encode(torch.zeros(1, 3, 32, 32))
 
@@ -162,7 +162,7 @@ def test_bad_checkpoints_fail_with_one_clear_line(tmp_path: Path) -> None:
     with pytest.raises(CheckpointError, match="not a checkpoint directory"):
         load_checkpoint(tmp_path / "nope")
     (tmp_path / "empty").mkdir()
-    with pytest.raises(CheckpointError, match="no config.json"):
+    with pytest.raises(CheckpointError, match=r"no config\.json"):
         load_checkpoint(tmp_path / "empty")
 
     other = FICCModel(FICCConfig.preset("tiny", num_codes=9)).save_pretrained(tmp_path / "other")
