@@ -66,7 +66,7 @@ def test_preprocess_frame_matches_opencv_and_handles_gray_crop_and_channels() ->
     g = preprocess_frame(frame[:, :, 0], RGB24)
     assert g.shape == (24, 24, 3) and (g[..., 0] == g[..., 2]).all()
     assert parse_crop("0, 34,160,160") == (0, 34, 160, 160)
-    with pytest.raises(DataError, match="4 channels|shape"):
+    with pytest.raises(DataError, match=r"shape \(10, 10, 4\)"):
         preprocess_frame(np.zeros((10, 10, 4), np.uint8), GRAY32)
     with pytest.raises(DataError, match="dtype float64"):
         preprocess_frame(np.zeros((10, 10, 3)), GRAY32)
@@ -101,7 +101,9 @@ def test_video_files_round_trip(tmp_path: Path) -> None:
     np.testing.assert_array_equal(_store_episode(store, 0), _expected(lossless, GRAY32))
     for k, name in ((1, "run2.mp4"), (2, "run10.avi")):
         # Lossy codecs: the store holds exactly what OpenCV decodes, preprocessed.
-        np.testing.assert_array_equal(_store_episode(store, k), _expected(list(read_video(videos / name)), GRAY32))
+        np.testing.assert_array_equal(
+            _store_episode(store, k), _expected(list(read_video(videos / name)), GRAY32)
+        )
     single = ingest(videos / "run2.mp4", tmp_path / "single", RGB24)
     assert single.num_frames == 9 and single.frame_shape == (24, 24, 3) and single.labels is None
 
@@ -109,7 +111,10 @@ def test_video_files_round_trip(tmp_path: Path) -> None:
 def test_gif_and_frame_folders_round_trip(tmp_path: Path) -> None:
     frames = _frames(6, levels=4)
     Image.fromarray(frames[0]).save(
-        tmp_path / "clip.gif", save_all=True, append_images=[Image.fromarray(f) for f in frames[1:]], duration=66
+        tmp_path / "clip.gif",
+        save_all=True,
+        append_images=[Image.fromarray(f) for f in frames[1:]],
+        duration=66,
     )
     store = ingest(tmp_path / "clip.gif", tmp_path / "gif_store", RGB24)
     np.testing.assert_array_equal(store.frames(np.arange(6)), _expected(frames, RGB24))

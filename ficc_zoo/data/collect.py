@@ -14,6 +14,7 @@ uniform policy no inverse model can beat E[1/|group(a)|] (``shared/spec/evaluati
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import errno
 import io
@@ -21,7 +22,7 @@ import json
 import os
 import zipfile
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -298,6 +299,48 @@ def collect(
         raise EnvError(
             f"{env_id} has a {cenv.env.action_space} action space; --labels needs discrete actions"
         )
+    uses_model = policy.startswith("sb3:") or policy.count(":") >= 2
+    with _torch_threads(1) if uses_model else contextlib.nullcontext():
+        return _record(
+            cenv,
+            env_id,
+            steps,
+            out,
+            policy,
+            seed,
+            labels,
+            identifiability_samples,
+            max_episode_steps,
+            noop_max,
+        )
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int) -> Iterator[None]:
+    # Batch-1 policy inference gains nothing from threads, and on a busy machine their synchronisation
+    # makes each step tens of times slower; the caller's setting is restored afterwards.
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _record(
+    cenv: CollectEnv,
+    env_id: str,
+    steps: int,
+    out: Path,
+    policy: str,
+    seed: int,
+    labels: bool,
+    identifiability_samples: int,
+    max_episode_steps: int | None,
+    noop_max: int,
+) -> dict[str, Any]:
     act, reset_policy = make_policy(policy, cenv, seed)
     cap = max_episode_steps or (ALE_MAX_EPISODE_STEPS if cenv.is_ale else None)
     probe = labels and cenv.is_ale and identifiability_samples > 0
