@@ -130,7 +130,7 @@ def test_collect_sb3_policy(tmp_path: Path) -> None:
         torch.set_num_threads(threads)
 
 
-def _collect_with_sb3(tmp_path: Path, PPO: type) -> None:  # noqa: N803
+def _collect_with_sb3(tmp_path: Path, PPO: type) -> None:
     model = PPO("CnnPolicy", _Spaces(), n_steps=16, batch_size=16, seed=0, device="cpu")
     model.save(tmp_path / "ppo.zip")
     meta = collect("ALE/Breakout-v5", 20, tmp_path / "rec", policy=f"sb3:{tmp_path / 'ppo.zip'}", labels=True)
