@@ -82,7 +82,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     i.add_argument("--config", metavar="CHECKPOINT", help="take the preprocessing from a checkpoint's config")
     i.add_argument(
-        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="e.g. obs.height=84"
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        nargs="+",
+        metavar="KEY=VALUE",
+        help="obs.height=84",
     )
     i.add_argument("--frame-skip", type=positive_int, default=1, help="keep 1 of every N source frames")
     i.add_argument("--fps", type=positive_float, help="agent step rate to resample videos to (instead of N)")
@@ -144,7 +150,7 @@ def run_ingest(args: argparse.Namespace) -> int:
         config = read_config(args.config)
     else:
         config = FICCConfig.preset(args.preset)
-    config = apply_overrides(config, args.overrides)
+    config = apply_overrides(config, [text for group in args.overrides for text in group])
     store = ingest(
         args.source,
         args.out,

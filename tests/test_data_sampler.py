@@ -121,6 +121,12 @@ def test_short_episodes_and_bad_arguments(tmp_path: Path) -> None:
         WindowSampler([tiny], WINDOW, batch_size=8, seed=0)
     with pytest.raises(DataError, match="no validation windows"):
         WindowSampler([store], WINDOW, batch_size=8, seed=0, split="val", val_fraction=0.0)
+    # A store too small to hold out anything is left out of validation, not the whole split.
+    short, _ = _store(tmp_path, "short", [8])
+    two, _ = _store(tmp_path, "two", [20, 20])
+    with pytest.warns(UserWarning, match="validating on the other stores"):
+        val = WindowSampler([short, two], WINDOW, batch_size=8, seed=0, split="val", val_fraction=0.2)
+    assert val.weights.tolist() == [0.0, 1.0]
     with pytest.raises(DataError, match="must exceed frame_stack"):
         WindowSampler([store], STACK, batch_size=8, seed=0)
     np.save(tmp_path / "rgb.npy", np.zeros((10, 16, 16, 3), np.uint8))

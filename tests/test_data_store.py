@@ -370,3 +370,19 @@ def test_mixed_resolutions_are_resized_with_a_warning(tmp_path: Path) -> None:
     with pytest.warns(UserWarning, match="mixes resolutions"):
         store = ingest(folder, tmp_path / "store", GRAY32)
     np.testing.assert_array_equal(store.frames(np.arange(4)), _expected([*small, *large], GRAY32))
+
+
+def test_ingest_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from ficc_zoo.cli.main import main
+
+    write_video(tmp_path / "a.mkv", _frames(20, 60, 60), fps=60)
+    args = ["ingest", str(tmp_path / "a.mkv"), "--out", str(tmp_path / "store"), "--preset", "tiny"]
+    assert (
+        main([*args, "--frame-skip", "4", "--crop", "2,2,56,56", "--set", "obs.height=48", "obs.width=48"])
+        == 0
+    )
+    store = FrameStore.open(tmp_path / "store")
+    assert store.num_frames == 5 and store.frame_shape == (48, 48, 1) and store.meta["crop"] == [2, 2, 56, 56]
+    assert "wrote store" in capsys.readouterr().err
+    assert main([*args, "--crop", "1,2"]) == 2
+    assert capsys.readouterr().err.strip().startswith("error: crop '1,2' is not X,Y,W,H")

@@ -96,14 +96,17 @@ class WindowSampler:
         self._segments = [self._split(s) for s in self.stores]
         w = np.array(weights, dtype=np.float64)
         # A store with no window in this split cannot be drawn, whatever its weight.
-        for k, seg in enumerate(self._segments):
-            if seg.num_windows == 0:
-                if w[k] > 0 and split == "val":
-                    raise DataError(
-                        f"store {self.stores[k].path} has no validation windows; use val_fraction > 0 "
-                        f"and episodes of at least {2 * (self.unroll_steps + 1)} frames, or drop split='val'"
-                    )
-                w[k] = 0.0
+        empty = [k for k, seg in enumerate(self._segments) if seg.num_windows == 0 and w[k] > 0]
+        w[empty] = 0.0
+        if split == "val" and empty:
+            names = ", ".join(str(self.stores[k].path) for k in empty)
+            fix = (
+                f"use val_fraction > 0 and episodes of at least {2 * (self.unroll_steps + 1)} frames, "
+                "or drop split='val'"
+            )
+            if not w.sum() > 0:
+                raise DataError(f"no validation windows in {names}; {fix}")
+            warnings.warn(f"no validation windows in {names}; validating on the other stores", stacklevel=2)
         if not w.sum() > 0:
             longest = max((e - s for st in self.stores for s, e in st.episodes), default=0)
             raise DataError(
