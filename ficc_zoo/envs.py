@@ -21,7 +21,7 @@ import re
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, SupportsFloat
 
 import gymnasium as gym
 import numpy as np
@@ -124,18 +124,44 @@ def _to_channels(stacked: np.ndarray, obs: ObsConfig) -> np.ndarray:
     return np.ascontiguousarray(stacked.reshape(*lead, *obs.shape))
 
 
-def _life_loss_wrapper() -> Any:
-    from stable_baselines3.common.atari_wrappers import EpisodicLifeEnv
+class EpisodicLife(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs):
+    """A lost life ends the episode but not the game: ``reset()`` then plays one NOOP and goes on.
 
-    class EpisodicLife(EpisodicLifeEnv):
-        """SB3's ``EpisodicLifeEnv``, except that an explicit ``reset(seed=...)`` always resets the game."""
+    The DQN / EfficientZero ``EpisodicLifeEnv`` semantics (as in SB3's), except that ``reset(seed=...)``
+    always restarts the game so that seeding stays reproducible.
+    """
 
-        def reset(self, **kwargs: Any) -> Any:
-            if kwargs.get("seed") is not None:
-                self.was_real_done = True
-            return super().reset(**kwargs)
+    def __init__(self, env: gym.Env[Any, Any]) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self)
+        super().__init__(env)
+        self._lives = 0
+        self._game_over = True
 
-    return EpisodicLife
+    def _ale_lives(self) -> int:
+        return int(self.env.unwrapped.ale.lives())  # type: ignore[attr-defined]
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._game_over = terminated or truncated
+        lives = self._ale_lives()
+        # lives > 0: some games sit at 0 lives for a few frames before the real game over.
+        if 0 < lives < self._lives:
+            terminated = True
+        self._lives = lives
+        return obs, reward, terminated, truncated, info
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        if self._game_over or seed is not None:
+            obs, info = self.env.reset(seed=seed, options=options)
+        else:
+            obs, _, terminated, truncated, info = self.env.step(0)
+            if terminated or truncated:
+                obs, info = self.env.reset(options=options)
+        self._game_over = False
+        self._lives = self._ale_lives()
+        return obs, info
 
 
 def _stacked_env(env: gym.Env, obs: ObsConfig) -> gym.Env:
@@ -185,7 +211,7 @@ def make_atari_env(
     )
     env = _stacked_env(env, obs)
     if train:
-        env = _life_loss_wrapper()(env)
+        env = EpisodicLife(env)
         env = TransformReward(env, lambda r: float(np.sign(float(r))))
     if seed is not None:
         env.reset(seed=seed)
@@ -320,6 +346,7 @@ __all__ = [
     "TEST_MAX_EPISODE_STEPS",
     "TRAIN_MAX_EPISODE_STEPS",
     "AtariGame",
+    "EpisodicLife",
     "VectorChannels",
     "is_atari",
     "make_atari_env",

@@ -170,7 +170,7 @@ class _LatentCore:
         return state.float().cpu().numpy()
 
 
-class FICCWrapper(gym.Wrapper[Any, Any, np.ndarray, Any]):
+class FICCWrapper(gym.Wrapper[Any, Any, np.ndarray, Any], gym.utils.RecordConstructorArgs):
     """One env whose observations are FICC latent states (optionally with the pixels too).
 
     ``env`` must emit the model's observations, ``(C * stack, H, W)`` uint8 (see :func:`ficc_zoo.make_env`).
@@ -191,6 +191,16 @@ class FICCWrapper(gym.Wrapper[Any, Any, np.ndarray, Any]):
         super().__init__(env)
         self.core = _LatentCore(
             env.observation_space, env.action_space, model, adapter, adapter_every, allow_sharing
+        )
+        # `env.spec.make()` (used by Gymnasium's checker) rebuilds the wrapper with a copy of the adapter.
+        gym.utils.RecordConstructorArgs.__init__(
+            self,
+            model=model,
+            adapter=self.core.adapter.to_dict(),
+            adapter_every=adapter_every,
+            latent_actions=latent_actions,
+            include_pixels=include_pixels,
+            allow_sharing=allow_sharing,
         )
         self.latent_actions = latent_actions
         self.include_pixels = include_pixels
