@@ -63,6 +63,9 @@ class WindowSampler:
     ) -> None:
         if not stores:
             raise DataError("no data stores given; pass at least one store or video source")
+        stacks = {s.obs.frame_stack for s in stores}
+        if frame_stack is None and len(stacks) > 1:
+            raise DataError(f"the stores were opened with frame stacks {sorted(stacks)}; pass frame_stack=")
         stack = frame_stack if frame_stack is not None else stores[0].obs.frame_stack
         if stack < 1 or window < stack + 1:
             raise DataError(
