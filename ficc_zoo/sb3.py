@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -67,6 +68,13 @@ class FICCFeaturesExtractor(BaseFeaturesExtractor):
             if features_dim is not None
             else nn.Identity()
         )
+
+    def apply(self, fn: Callable[[nn.Module], None]) -> FICCFeaturesExtractor:
+        # SB3's ActorCriticPolicy re-initialises every Linear / Conv2d of its extractor through apply()
+        # (orthogonal init); the pretrained R must survive that, so apply() reaches the head only.
+        self.head.apply(fn)
+        fn(self)
+        return self
 
     def train(self, mode: bool = True) -> FICCFeaturesExtractor:
         super().train(mode)

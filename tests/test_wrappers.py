@@ -182,8 +182,6 @@ def test_unusable_envs_are_refused_with_one_line(tiny: FICCModel) -> None:
         make_env(GAME, model=tiny, frobnicate=1)
     with pytest.raises(CheckpointError, match="unknown model"):
         make_env(GAME, model="no-such-model")
-    for err in (EnvError, CheckpointError):
-        assert issubclass(err, Exception)
 
 
 def test_image_envs_are_preprocessed_to_the_model(tiny: FICCModel) -> None:
