@@ -54,6 +54,7 @@ __all__ = [
     "RecurrentFn",
     "RecurrentOutput",
     "SearchResult",
+    "SearchWorkspace",
     "batched_search",
     "default_reset_lstm",
     "default_stack",
@@ -129,6 +130,28 @@ def _is_torch(x: Any) -> bool:
     return type(x).__module__.startswith("torch")
 
 
+def _torch_empty(shape: tuple[int, ...], like: Any) -> Any:
+    """An uninitialised tensor like ``like``. On the CPU the memory comes from numpy, which asks the
+    kernel for huge pages on large blocks: first-touch page faults of fresh 10-700 MB pools and
+    gathers otherwise cost more than the search itself (measured 5x on the pool, 8x on a gather)."""
+    import torch
+
+    if like.device.type == "cpu" and like.dtype in _NUMPY_DTYPES:
+        return torch.from_numpy(np.empty(shape, dtype=_NUMPY_DTYPES[like.dtype]))
+    return torch.empty(shape, dtype=like.dtype, device=like.device)
+
+
+def _numpy_dtypes() -> dict[Any, Any]:
+    try:
+        import torch
+    except ImportError:  # numpy states only
+        return {}
+    return {torch.float32: np.float32, torch.float64: np.float64, torch.float16: np.float16}
+
+
+_NUMPY_DTYPES = _numpy_dtypes()
+
+
 def _stack_member(batches: Sequence[Any], dim: int) -> Any:
     if _is_torch(batches[0]):
         import torch
@@ -151,7 +174,8 @@ def _index_like(idx: np.ndarray, x: Any) -> Any:
     if _is_torch(x):
         import torch
 
-        return torch.from_numpy(idx).to(x.device, non_blocking=True)
+        t = torch.from_numpy(idx)
+        return t if x.device.type == "cpu" else t.to(x.device, non_blocking=True)
     return idx
 
 
@@ -160,13 +184,23 @@ def default_take(pool: Any, sim_idx: np.ndarray, batch_idx: np.ndarray) -> Any:
     if pool is None:
         return None
     if isinstance(pool, tuple | list):
-        out = []
-        for x in pool:
-            s, b = _index_like(sim_idx, x), _index_like(batch_idx, x)
-            y = x[:, s, b]
-            out.append(y.contiguous() if _is_torch(y) else y)
-        return type(pool)(out)
-    return pool[_index_like(sim_idx, pool), _index_like(batch_idx, pool)]
+        flat = sim_idx * pool[0].shape[2] + batch_idx
+        idx = _index_like(flat, pool[0])
+        return type(pool)(_take_flat(x, idx, 1) for x in pool)
+    return _take_flat(pool, _index_like(sim_idx * pool.shape[1] + batch_idx, pool), 0)
+
+
+def _take_flat(x: Any, flat: Any, dim: int) -> Any:
+    # Merging the simulation and batch axes is a view for a stacked pool, so this is one gather.
+    if _is_torch(x):
+        import torch
+
+        merged = x.flatten(dim, dim + 1)
+        shape = list(merged.shape)
+        shape[dim] = flat.shape[0]
+        return torch.index_select(merged, dim, flat, out=_torch_empty(tuple(shape), x))
+    merged = x.reshape((*x.shape[:dim], -1, *x.shape[dim + 2 :]))
+    return np.take(merged, flat, axis=dim)
 
 
 def default_reset_lstm(lstm: Any, mask: np.ndarray) -> Any:
@@ -186,53 +220,113 @@ def _zero_rows(x: Any, mask: np.ndarray, dim: int) -> Any:
     return np.where(mask.reshape(shape), np.zeros((), dtype=x.dtype), x)
 
 
-class _GrowingStack:
-    """The default stack, made incremental: the search only ever appends to its list of batches, so
-    each call copies just the new batches into a buffer preallocated for all simulations, instead of
-    re-stacking the whole pool (quadratic in the number of simulations)."""
+class SearchWorkspace:
+    """Memory that :func:`batched_search` may keep between calls: the state pools, the gather
+    buffers and the tree arrays, each grown to the largest search so far.
 
-    def __init__(self, capacity: int) -> None:
-        self.capacity = capacity
-        self.filled = 0
-        self.buffer: Any = None
+    Without one every search allocates afresh, and on the CPU first-touch page faults of a fresh
+    pool (about 1 GB for 1,536 EfficientZero roots) can cost more than the search. Keep one per
+    thread that searches (self-play, reanalysis); never share one between concurrent searches.
+    """
 
-    def __call__(self, batches: Sequence[Any]) -> Any:
-        if batches[0] is None:
-            return None
-        if self.buffer is None:
-            self.buffer = self._allocate(batches[0])
-        for k in range(self.filled, len(batches)):
-            self._write(self.buffer, batches[k], k)
-        self.filled = len(batches)
-        return self._view(self.buffer, self.filled)
+    def __init__(self) -> None:
+        self._store: dict[tuple[Any, ...], Any] = {}
 
-    def _allocate(self, x: Any) -> Any:
-        if isinstance(x, tuple | list):
-            return type(x)(self._alloc_member(m, 1) for m in x)
-        return self._alloc_member(x, 0)
+    def array(self, key: tuple[Any, ...], shape: tuple[int, ...], dtype: Any) -> np.ndarray:
+        """An uninitialised numpy array; its contents may be those of an earlier search."""
+        n = math.prod(shape)
+        full = (*key, np.dtype(dtype).str)
+        buf = self._store.get(full)
+        if buf is None or buf.size < n:
+            buf = np.empty(n, dtype=dtype)
+            self._store[full] = buf
+        return buf[:n].reshape(shape)
 
-    def _alloc_member(self, x: Any, dim: int) -> Any:
-        shape = (*x.shape[:dim], self.capacity, *x.shape[dim:])
-        if _is_torch(x):
-            import torch
+    def like(self, key: tuple[Any, ...], shape: tuple[int, ...], like: Any) -> Any:
+        """An uninitialised array or tensor with the dtype (and device) of ``like``."""
+        if not _is_torch(like):
+            return self.array(key, shape, np.asarray(like).dtype)
+        n = math.prod(shape)
+        full = (*key, str(like.dtype), str(like.device))
+        buf = self._store.get(full)
+        if buf is None or buf.numel() < n:
+            buf = _torch_empty((n,), like)
+            self._store[full] = buf
+        return buf[:n].view(shape)
 
-            return torch.empty(shape, dtype=x.dtype, device=x.device)
-        x = np.asarray(x)
-        return np.empty(shape, dtype=x.dtype)
+    def clear(self) -> None:
+        """Release everything."""
+        self._store.clear()
 
-    @staticmethod
-    def _write(buffer: Any, x: Any, k: int) -> None:
-        if isinstance(buffer, tuple | list):
-            for buf, m in zip(buffer, x):
-                buf[:, k] = m
-        else:
-            buffer[k] = x
 
-    @staticmethod
-    def _view(buffer: Any, n: int) -> Any:
-        if isinstance(buffer, tuple | list):
-            return type(buffer)(buf[:, :n] for buf in buffer)
-        return buffer[:n]
+class _StatePool:
+    """The default state pool: every simulation's batch is copied into slot ``k`` of a buffer with
+    room for all simulations (``[S + 1, B, ...]``; ``[L, S + 1, B, ...]`` inside tuples), so each
+    simulation's parents are one gather by flat index ``k * B + b``, into a reused buffer."""
+
+    def __init__(self, name: str, root: Any, capacity: int, ws: SearchWorkspace) -> None:
+        self.is_tuple = isinstance(root, tuple | list)
+        self.kind = type(root) if self.is_tuple else None
+        members = list(root) if self.is_tuple else [root]
+        self.dim = 1 if self.is_tuple else 0
+        self.ws, self.name = ws, name
+        self.pools: list[Any] = []
+        self.merged: list[Any] = []
+        self.dst: list[Any] = []
+        for i, m in enumerate(members):
+            d = self.dim
+            shape = (*m.shape[:d], capacity, *m.shape[d:])
+            pool = ws.like((name, "pool", i, tuple(m.shape[:d]), tuple(m.shape[d + 1 :])), shape, m)
+            self.pools.append(pool)
+            merged_shape = (*m.shape[:d], capacity * m.shape[d], *m.shape[d + 1 :])
+            self.merged.append(pool.reshape(merged_shape))
+        self.put(0, root)
+
+    def put(self, k: int, batch: Any) -> None:
+        members = list(batch) if self.is_tuple else [batch]
+        if len(members) != len(self.pools):
+            raise DataError(f"recurrent {self.name} has {len(members)} parts, the roots' {len(self.pools)}")
+        for pool, m in zip(self.pools, members):
+            if _is_torch(m):
+                m = m.detach()
+            if self.dim:
+                pool[:, k] = m
+            else:
+                pool[k] = m
+
+    def zero(self, k: int, mask: np.ndarray) -> None:
+        """Zero the states of slot ``k`` where ``mask`` holds (the LSTM reset at a horizon)."""
+        rows = np.flatnonzero(mask)
+        for pool in self.pools:
+            if _is_torch(pool):
+                idx = _index_like(rows, pool)
+                (pool[:, k] if self.dim else pool[k]).index_fill_(0 if not self.dim else 1, idx, 0)
+            elif self.dim:
+                pool[:, k, rows] = 0
+            else:
+                pool[k, rows] = 0
+
+    def gather(self, flat: np.ndarray) -> Any:
+        if not self.dst:
+            # Allocated on first use, then reused by every simulation of this search.
+            for i, merged in enumerate(self.merged):
+                shape = list(merged.shape)
+                shape[self.dim] = flat.shape[0]
+                self.dst.append(self.ws.like((self.name, "gather", i), tuple(shape), merged))
+        idx: Any = None
+        for merged, dst in zip(self.merged, self.dst):
+            if _is_torch(merged):
+                import torch
+
+                idx = _index_like(flat, merged) if idx is None else idx
+                torch.index_select(merged, self.dim, idx, out=dst)
+            else:
+                # mode="clip" lets numpy write straight into dst; the indices are in range anyway.
+                np.take(merged, flat, axis=self.dim, out=dst, mode="clip")
+        if self.is_tuple:
+            assert self.kind is not None
+            return self.kind(self.dst)
+        return self.dst[0]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -309,6 +403,7 @@ def batched_search(
     stack: Callable[[Sequence[Any]], Any] | None = None,
     take: Callable[[Any, np.ndarray, np.ndarray], Any] | None = None,
     reset_lstm: Callable[[Any, np.ndarray], Any] | None = None,
+    workspace: SearchWorkspace | None = None,
 ) -> SearchResult:
     """Run ``config.num_simulations`` simulations for ``B`` roots at once.
 
@@ -318,7 +413,9 @@ def batched_search(
     roots) into a pool and ``take(pool, sim_idx, batch_idx)`` gathers the leaves' parents from it, once
     per simulation, for the hidden and for the LSTM states alike; ``reset_lstm(lstm, mask)`` zeroes the
     LSTM states of the new nodes that start a horizon. The defaults handle torch tensors, numpy arrays
-    and tuples of them (batch in dim 1 inside tuples), and the default stack is incremental.
+    and tuples of them (batch in dim 1 inside tuples); with both defaults the pool is filled in place
+    and the batches handed to ``recurrent_fn`` are reused buffers, valid until it returns.
+    ``workspace`` keeps that memory between calls (see :class:`SearchWorkspace`).
     """
     logits = np.asarray(root_policy_logits, dtype=np.float64)
     if logits.ndim != 2 or logits.shape[1] == 0:
@@ -335,20 +432,22 @@ def batched_search(
     R = M * B  # rows
     arangeB = np.arange(B)
 
-    prior = np.empty((R, A))
-    n_child = np.empty((R, A))  # visits of each child edge
-    q_child = np.empty((R, A))  # r + gamma V(child), meaningful where n_child > 0
-    child = np.empty((R, A), dtype=np.int64)  # row of each child, -1 while unexpanded
-    n_node = np.empty(R)
-    w_node = np.empty(R)
-    vp_node = np.empty(R)
-    reset_node = np.empty(R, dtype=bool)
-    r_node = np.empty(R)  # reward against the true parent
-    q_node = np.empty(R)  # the node's own edge value, for the min-max statistics
+    ws = workspace if workspace is not None else SearchWorkspace()
+    f64 = np.float64
+    prior = ws.array(("prior",), (R, A), f64)
+    n_child = ws.array(("n_child",), (R, A), f64)  # visits of each child edge
+    q_child = ws.array(("q_child",), (R, A), f64)  # r + gamma V(child), meaningful where n_child > 0
+    child = ws.array(("child",), (R, A), np.int64)  # row of each child, -1 while unexpanded
+    n_node = ws.array(("n_node",), (R,), f64)
+    w_node = ws.array(("w_node",), (R,), f64)
+    vp_node = ws.array(("vp_node",), (R,), f64)
+    reset_node = ws.array(("reset_node",), (R,), np.bool_)
+    r_node = ws.array(("r_node",), (R,), f64)  # reward against the true parent
+    q_node = ws.array(("q_node",), (R,), f64)  # the node's own edge value, for the min-max statistics
     # What selection reads, one gather per depth step: exploration term U, visited Q (0 where
     # unvisited), unvisited mask, and the mean-Q numerator and denominator (mean Q = (pq + num) / den).
     width = 3 * A + 2
-    blk = np.empty((R, width))
+    blk = ws.array(("blk",), (R, width), f64)
     iu, iv, im, iq, idn = slice(0, A), slice(A, 2 * A), slice(2 * A, 3 * A), 3 * A, 3 * A + 1
     fresh = np.zeros(width)
     fresh[im] = 1.0
@@ -373,11 +472,13 @@ def batched_search(
     r_node[rows0] = 0.0
     blk[rows0] = fresh
 
-    # One incremental pool each for the hidden and the LSTM states.
-    stack_h = stack if stack is not None else _GrowingStack(M)
-    stack_l = stack if stack is not None else _GrowingStack(M)
+    # States: in place in preallocated pools with the defaults, else through the caller's stack/take
+    # over the list of per-simulation batches.
+    pooled = stack is None and take is None
+    stack_fn = stack if stack is not None else default_stack
     take_fn = take if take is not None else default_take
-    reset_fn = reset_lstm if reset_lstm is not None else default_reset_lstm
+    hpool = _StatePool("hidden", root_hidden, M, ws) if pooled and root_hidden is not None else None
+    lpool = _StatePool("lstm", root_lstm, M, ws) if pooled and root_lstm is not None else None
     hidden_batches: list[Any] = [root_hidden]
     lstm_batches: list[Any] = [root_lstm]
 
@@ -423,9 +524,13 @@ def batched_search(
         action = path_acts[depth - 1, arangeB]
 
         # ---- expansion: one network call for all leaves.
-        sim_idx, b_idx = parent // B, arangeB
-        hidden = take_fn(stack_h(hidden_batches), sim_idx, b_idx)
-        lstm = take_fn(stack_l(lstm_batches), sim_idx, b_idx)
+        if pooled:
+            hidden = hpool.gather(parent) if hpool is not None else None
+            lstm = lpool.gather(parent) if lpool is not None else None
+        else:
+            sim_idx = parent // B
+            hidden = take_fn(stack_fn(hidden_batches), sim_idx, arangeB)
+            lstm = take_fn(stack_fn(lstm_batches), sim_idx, arangeB)
         out = recurrent_fn(hidden, lstm, action.copy())
         value = _as_batch(out.value, "recurrent value", (B,))
         vp = _as_batch(out.value_prefix, "recurrent value_prefix", (B,))
@@ -433,11 +538,23 @@ def batched_search(
         if pl.shape != (B, A):
             raise DataError(f"recurrent policy_logits has shape {pl.shape}, expected {(B, A)}")
         is_reset = depth % horizon == 0
-        new_lstm = out.lstm
-        if new_lstm is not None and is_reset.any():
-            new_lstm = reset_fn(new_lstm, is_reset)
-        hidden_batches.append(out.hidden)
-        lstm_batches.append(new_lstm)
+        any_reset = bool(is_reset.any())
+        if pooled:
+            if hpool is not None:
+                hpool.put(k, out.hidden)
+            if lpool is not None:
+                if reset_lstm is None:
+                    lpool.put(k, out.lstm)
+                    if any_reset:
+                        lpool.zero(k, is_reset)
+                else:
+                    lpool.put(k, reset_lstm(out.lstm, is_reset) if any_reset else out.lstm)
+        else:
+            new_lstm = out.lstm
+            if new_lstm is not None and any_reset:
+                new_lstm = (reset_lstm or default_reset_lstm)(new_lstm, is_reset)
+            hidden_batches.append(out.hidden)
+            lstm_batches.append(new_lstm)
 
         rows = slice(k * B, (k + 1) * B)
         leaf_rows = np.arange(k * B, (k + 1) * B)
