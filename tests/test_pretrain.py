@@ -1,10 +1,17 @@
-"""The pretraining trainer in-process: schedules, augmentation, checkpoints, exact resume, multi-game, CLI."""
+"""The pretraining trainer: schedules, augmentation, checkpoints, exact resume, multi-game, CLI, and as real
+processes: kill -9 and Ctrl-C followed by --resume, and 2-process DDP over gloo."""
 
 from __future__ import annotations
 
 import itertools
 import json
 import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -43,9 +50,18 @@ TRAIN_SETS = [
     "train.checkpoint_every=4",
     "train.log_every=1",
     "train.val_batches=1",
-    "train.threads=2",
+    # One thread: on shared cores an OpenMP team of two stalls at every barrier (60x slower measured).
+    "train.threads=1",
     "train.progress=false",
 ]
+
+
+@pytest.fixture(autouse=True)
+def _restore_torch_threads() -> Iterator[None]:
+    """The trainer sets torch's (process-wide) thread count; give other tests theirs back."""
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
 
 
 def write_recording(
@@ -75,7 +91,10 @@ def configs(*extra: str) -> tuple[FICCConfig, PretrainConfig]:
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return write_recording(tmp_path_factory.mktemp("rec") / "game")
+    rec = write_recording(tmp_path_factory.mktemp("rec") / "game")
+    model_cfg, _ = configs()
+    open_dataset(rec, model_cfg.obs)  # ingest once; every test and subprocess reuses the cached store
+    return rec
 
 
 def train_records(run_dir: Path) -> list[dict]:
@@ -137,13 +156,15 @@ def test_augmenter_is_per_observation_and_seeded() -> None:
     assert not torch.equal(aug(x), out)
 
 
-def test_unused_parameters_are_the_unread_decoder_heads() -> None:
+def test_unused_parameters_are_found_and_frozen(recording: Path, tmp_path: Path) -> None:
     model_cfg, _ = configs()
-    unused = unused_parameters(FICCModel(model_cfg))
-    assert unused and all(".heads." in n for n in unused)
-    assert not any(n.startswith(("representation.", "dynamics.", "lag.", "vq.")) for n in unused)
-    multiscale, _ = configs("diff_decoder=multiscale")
-    assert not any(n.startswith("diff_decoder.") for n in unused_parameters(FICCModel(multiscale)))
+    assert unused_parameters(FICCModel(model_cfg)) == []
+    # LAG-D (no VQ bottleneck) never reads the codebook: DDP would stall on it, so it is frozen.
+    lag_d, train_cfg = configs("quantize=false", "train.steps=1")
+    assert unused_parameters(FICCModel(lag_d)) == ["vq.codebook.weight"]
+    trainer = Trainer(lag_d, train_cfg, [open_dataset(recording, lag_d.obs)], tmp_path / "run")
+    assert trainer.learner.frozen == ["vq.codebook.weight"]
+    assert not trainer.model.vq.codebook.weight.requires_grad
 
 
 def test_training_writes_checkpoints_best_final_and_logs(recording: Path, tmp_path: Path) -> None:
@@ -233,7 +254,7 @@ def test_cli_pretrain_and_one_line_errors(
     recording: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     run = tmp_path / "run"
-    sets = [*MODEL_SETS, "train.threads=2", "train.val_batches=1"]
+    sets = [*MODEL_SETS, "train.threads=1", "train.val_batches=1"]
     args = [
         "pretrain",
         str(recording),
@@ -257,3 +278,114 @@ def test_cli_pretrain_and_one_line_errors(
     assert err.startswith("error: unknown train field 'train.bogus'") and err.count("\n") == 1
     assert cli_main([*args, "--out", str(tmp_path / "y"), "--set", "train.lr=fast"]) == 2
     assert "train.lr='fast' has the wrong type" in capsys.readouterr().err
+
+
+# -- real processes ------------------------------------------------------------------------------
+
+STEPS = 40
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ, TQDM_DISABLE="1", PYTHONUNBUFFERED="1", OMP_NUM_THREADS="1")
+    env.pop("WORLD_SIZE", None)
+    return env
+
+
+def _pretrain(
+    rec: Path, run: Path, *extra: str, sets: tuple[str, ...] = (), launcher: list[str] | None = None
+) -> subprocess.Popen[str]:
+    cmd = [
+        *(launcher or [sys.executable]),
+        "-m",
+        "ficc_zoo.cli.main",
+        "pretrain",
+        str(rec),
+        "--preset",
+        "tiny",
+        "--out",
+        str(run),
+        "--no-progress",
+        *extra,
+        "--set",
+        *MODEL_SETS,
+        *TRAIN_SETS,
+        *sets,
+    ]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env())
+
+
+def _wait_for_checkpoint(proc: subprocess.Popen[str], run: Path, step: int, timeout: float = 120) -> None:
+    marker = run / "checkpoints" / f"step-{step:08d}" / "trainer_state.json"
+    deadline = time.monotonic() + timeout
+    while not marker.exists():
+        if proc.poll() is not None:
+            raise AssertionError(f"pretrain exited early ({proc.returncode}): {proc.stderr.read()}")  # type: ignore[union-attr]
+        if time.monotonic() > deadline:
+            proc.kill()
+            raise AssertionError(f"no checkpoint at step {step} after {timeout} s")
+        time.sleep(0.01)
+
+
+def test_kill9_and_ctrl_c_then_resume_match_an_uninterrupted_run(recording: Path, tmp_path: Path) -> None:
+    model_cfg, train_cfg = configs(f"train.steps={STEPS}")
+    store = open_dataset(recording, model_cfg.obs)
+    Trainer(model_cfg, train_cfg, [store], tmp_path / "straight").fit()
+
+    run = tmp_path / "run"
+    steps = f"--steps={STEPS}"
+    killed = _pretrain(recording, run, steps)
+    _wait_for_checkpoint(killed, run, 4)
+    killed.send_signal(signal.SIGKILL)
+    assert killed.wait(60) == -signal.SIGKILL
+
+    # Resume, then Ctrl-C: the run saves where it is and says how to continue.
+    interrupted = _pretrain(recording, run, steps, "--resume")
+    _wait_for_checkpoint(interrupted, run, 8)
+    interrupted.send_signal(signal.SIGINT)
+    _, err = interrupted.communicate(timeout=60)
+    assert interrupted.returncode == 130, err
+    assert "interrupted at step" in err and "--resume" in err
+    saved = max(int(p.name.removeprefix("step-")) for p in (run / "checkpoints").iterdir())
+    assert 8 <= saved < STEPS
+
+    finished = _pretrain(recording, run, steps, "--resume")
+    _, err = finished.communicate(timeout=120)
+    assert finished.returncode == 0, err
+
+    assert losses(run) == losses(tmp_path / "straight")
+    assert [r["step"] for r in losses(run)] == list(range(1, STEPS + 1))
+    a = load_file(str(run / "final" / "model.safetensors"))
+    b = load_file(str(tmp_path / "straight" / "final" / "model.safetensors"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_ddp_two_cpu_processes_gloo_train_one_model(recording: Path, tmp_path: Path) -> None:
+    run = tmp_path / "ddp"
+    launcher = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2"]
+    proc = _pretrain(
+        recording,
+        run,
+        "--steps=4",
+        "--batch-size=8",
+        "--checkpoint-every=2",
+        sets=("train.threads=1",),
+        launcher=launcher,
+    )
+    _, err = proc.communicate(timeout=180)
+    assert proc.returncode == 0, err
+    assert "2 processes" in err
+
+    records = read_metrics(run)
+    start = records[0]
+    assert start["event"] == "start" and start["world_size"] == 2 and start["threads"] == 1
+    # Only rank 0 logs and saves: one record per step, one model.
+    assert [r["step"] for r in records if "train/total" in r] == [1, 2, 3, 4]
+    model = FICCModel.from_pretrained(run / "final")
+    fresh = FICCModel(model.config)
+    trained = model.state_dict()["representation.downsample.conv1.weight"]
+    assert not torch.equal(trained, fresh.state_dict()["representation.downsample.conv1.weight"])
+    # The run's sampling depends on the number of processes, so a 1-process resume is refused.
+    model_cfg, train_cfg = configs("train.steps=4", "train.batch_size=8", "train.checkpoint_every=2")
+    store = open_dataset(recording, model_cfg.obs)
+    with pytest.raises(ConfigError, match="number of DDP processes differs"):
+        Trainer(model_cfg, train_cfg, [store], run, resume=True)
