@@ -1,0 +1,476 @@
+"""``ficc finetune``: EfficientZero on one game, from scratch or from a pretrained FICC model.
+
+Run directory::
+
+    RUN_DIR/run.json          what was asked (env, model, preset, seed) and the full EZConfig
+    RUN_DIR/metrics.jsonl     one record per log interval / episode batch / evaluation (step = env steps)
+    RUN_DIR/tb/               the same scalars for TensorBoard
+    RUN_DIR/checkpoint/       learner.safetensors, replay.npz, state.json: everything to resume exactly
+    RUN_DIR/adapters/GAME.json  FICC only: this game's action adapter (counts + map)
+    RUN_DIR/agent/            the final agent: config.json + model.safetensors (+ adapter.json)
+    RUN_DIR/results.json      evaluation returns and human-normalised scores
+
+Everything is written atomically. Collection and learning interleave in one process, paced by counters
+(``learner_steps`` spread evenly over the env steps after the warm-up), so a run is a deterministic
+function of its seed on a given machine; ``--resume`` continues from the last checkpoint and gives the
+same result as a run that was never interrupted.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..errors import CheckpointError, ConfigError, EnvError
+from ..io import atomic_dir, atomic_write_json
+from .config import EZConfig
+from .hns import game_name, human_normalized_score
+from .learner import Learner
+from .networks import EZNetwork
+from .reanalyze import make_batch
+from .replay import ReplayBuffer
+from .selfplay import Collector, EnvFn, evaluate, frame_codec, latent_codes, temperature
+
+RUN_FORMAT = 1
+AGENT_MODEL_TYPE = "ficc-efficientzero"
+
+
+# -- environments ---------------------------------------------------------------------------------
+def make_env_fns(env_id: str, cfg: EZConfig, train: bool, count: int) -> list[EnvFn]:
+    """Env constructors: the Atari protocol for image configs, ``gym.make`` for vector ones."""
+    steps = cfg.max_episode_steps if train else cfg.eval_max_episode_steps
+    if cfg.is_vector:
+        import gymnasium as gym
+
+        return [lambda: gym.make(env_id, max_episode_steps=steps) for _ in range(count)]
+    from ..envs import make_atari_env
+
+    return [
+        lambda: make_atari_env(env_id, cfg.obs, train=train, max_episode_steps=steps) for _ in range(count)
+    ]
+
+
+def probe_env(env_id: str, cfg: EZConfig) -> tuple[int, tuple[int, ...]]:
+    """(number of actions, observation shape) of an env, checked against the config."""
+    import gymnasium as gym
+
+    try:
+        env = make_env_fns(env_id, cfg, True, 1)[0]()
+    except gym.error.Error as e:
+        raise EnvError(
+            f"cannot make {env_id!r} ({e}); check the env id (e.g. BreakoutNoFrameskip-v4)"
+        ) from None
+    try:
+        if not isinstance(env.action_space, gym.spaces.Discrete):
+            raise EnvError(
+                f"{env_id} has a {type(env.action_space).__name__} action space; EfficientZero needs Discrete"
+            )
+        shape = tuple(env.observation_space.shape or ())
+        return int(env.action_space.n), shape
+    finally:
+        env.close()
+
+
+# -- agents -----------------------------------------------------------------------------------------
+def save_agent(net: EZNetwork, directory: Path, env_id: str, adapter: dict[str, Any] | None) -> Path:
+    """Write the final agent as config.json + model.safetensors (+ adapter.json), atomically."""
+    from safetensors.torch import save_file
+
+    from .. import __version__
+
+    state = {k: v.detach().cpu().contiguous() for k, v in net.state_dict().items()}
+    meta = {
+        "model_type": AGENT_MODEL_TYPE,
+        "ficc_zoo_version": __version__,
+        "env_id": env_id,
+        "num_actions": net.num_actions,
+        "num_codes": int(net.action_codebook.shape[0]) if net.latent_actions else 0,
+        "code_dim": int(net.action_codebook.shape[1]) if net.latent_actions else 0,
+        "config": net.config.to_dict(),
+    }
+    with atomic_dir(directory) as tmp:
+        (tmp / "config.json").write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+        save_file(
+            state, str(tmp / "model.safetensors"), metadata={"format": "pt", "model_type": AGENT_MODEL_TYPE}
+        )
+        if adapter is not None:
+            (tmp / "adapter.json").write_text(json.dumps(adapter, indent=2) + "\n")
+    return directory
+
+
+def load_agent(directory: str | Path, device: str | torch.device = "cpu") -> EZNetwork:
+    """Load an agent written by :func:`save_agent` (safetensors + JSON, nothing unpickled)."""
+    from safetensors.torch import load_file
+
+    directory = Path(directory)
+    cfg_path = directory / "config.json"
+    if not cfg_path.is_file():
+        raise CheckpointError(
+            f"{directory} has no config.json; pass RUN_DIR/agent of a finished `ficc finetune`"
+        )
+    meta = json.loads(cfg_path.read_text())
+    if meta.get("model_type") != AGENT_MODEL_TYPE:
+        raise CheckpointError(
+            f"{cfg_path} is not an EfficientZero agent (model_type != {AGENT_MODEL_TYPE!r})"
+        )
+    cfg = EZConfig.from_dict(meta["config"])
+    net = EZNetwork(cfg, int(meta["num_actions"]), int(meta["num_codes"]), int(meta["code_dim"]))
+    net.load_state_dict(load_file(str(directory / "model.safetensors")))
+    return net.to(device).eval()
+
+
+# -- the run ----------------------------------------------------------------------------------------
+def _resolve_ficc(model: Any, device: str) -> tuple[Any, str | None]:
+    """(FICCModel or None, a description for run.json)."""
+    if model is None or (isinstance(model, str) and model.lower() == "none"):
+        return None, None
+    from ..model import FICCModel
+
+    if isinstance(model, FICCModel):
+        return model.to(device).eval(), getattr(model, "source", None) and str(model.source) or "<in-memory>"
+    from ..registry import load
+
+    ficc = load(str(model), device=device)
+    return ficc.eval(), str(model)
+
+
+def build_config(
+    preset: str | EZConfig, ficc_config: Any, env_steps: int | None, overrides: dict[str, Any] | None
+) -> EZConfig:
+    """The run's EZConfig: a preset on the FICC model's network, ``--env-steps`` rescaling the schedule."""
+    cfg = preset if isinstance(preset, EZConfig) else EZConfig.preset(preset, ficc=ficc_config)
+    if ficc_config is not None:
+        from .config import network_from_ficc
+
+        cfg = cfg.with_overrides(**network_from_ficc(ficc_config), lr_schedule="constant")
+    if env_steps is not None:
+        if env_steps < 2:
+            raise ConfigError(f"--env-steps {env_steps} is too small; use at least 2")
+        scale = env_steps / cfg.env_steps
+        random_steps = min(cfg.random_steps, env_steps // 5)
+        cfg = cfg.with_overrides(
+            env_steps=env_steps,
+            learner_steps=max(1, round(cfg.learner_steps * scale)),
+            random_steps=random_steps,
+        )
+    if overrides:
+        cfg = cfg.with_overrides(**overrides)
+    return cfg
+
+
+def learner_target(cfg: EZConfig, env_steps: int) -> int:
+    """Learner steps due after ``env_steps`` transitions (none during the random warm-up)."""
+    if env_steps <= cfg.random_steps:
+        return 0
+    frac = (env_steps - cfg.random_steps) / (cfg.env_steps - cfg.random_steps)
+    return min(cfg.learner_steps, math.floor(frac * cfg.learner_steps + 1e-9))
+
+
+def _summary(env_id: str, env_step: int, learner_step: int, returns: list[float]) -> dict[str, Any]:
+    mean = float(np.mean(returns)) if returns else float("nan")
+    game = game_name(env_id)
+    return {
+        "env_step": env_step,
+        "learner_step": learner_step,
+        "episodes": len(returns),
+        "mean_return": mean,
+        "std_return": float(np.std(returns)) if returns else float("nan"),
+        "returns": returns,
+        "hns": human_normalized_score(env_id, mean) if game is not None and returns else None,
+    }
+
+
+def finetune(
+    env_id: str,
+    out: str | Path,
+    model: Any = None,
+    preset: str | EZConfig = "atari50k",
+    *,
+    env_steps: int | None = None,
+    device: str = "cpu",
+    resume: bool = False,
+    seed: int = 0,
+    overrides: dict[str, Any] | None = None,
+    progress: bool = True,
+    stop_at_env_step: int | None = None,
+) -> dict[str, Any] | None:
+    """Train EfficientZero on ``env_id``; returns the content of ``results.json``.
+
+    ``model``: None / ``"none"`` for scratch, a FICC model name, checkpoint path or :class:`FICCModel`.
+    ``stop_at_env_step`` stops after the first checkpoint at or past that step, as an interruption would
+    (returns None); ``resume=True`` then continues the run.
+    """
+    run_dir = Path(out)
+    run_file = run_dir / "run.json"
+    if resume:
+        if not run_file.is_file():
+            raise CheckpointError(f"{run_dir} has no run.json to resume; start it without --resume")
+        run_info = json.loads(run_file.read_text())
+        if run_info.get("env_id") != env_id:
+            raise ConfigError(
+                f"{run_dir} trains {run_info.get('env_id')}, not {env_id}; resume with the same ENV_ID"
+            )
+        cfg = EZConfig.from_dict(run_info["config"])
+        seed = int(run_info["seed"])
+        if model is None and run_info.get("model") is not None:
+            model = run_info["model"]
+        ficc, model_desc = _resolve_ficc(model, device)
+        if (model_desc is None) != (run_info.get("model") is None):
+            raise ConfigError(
+                f"{run_dir} was started with --model {run_info.get('model') or 'none'}; resume with it"
+            )
+    else:
+        if run_file.exists():
+            raise ConfigError(
+                f"{run_dir} already holds a run; pass --resume to continue it or choose another --out"
+            )
+        ficc, model_desc = _resolve_ficc(model, device)
+        cfg = build_config(preset, ficc.config if ficc is not None else None, env_steps, overrides)
+    num_actions, obs_shape = probe_env(env_id, cfg)
+    if cfg.is_vector and obs_shape != (cfg.vector_obs_dim,):
+        if len(obs_shape) != 1:
+            raise EnvError(f"{env_id} has observations {obs_shape}; the vector preset needs flat ones")
+        cfg = cfg.with_overrides(vector_obs_dim=int(obs_shape[0]))
+    if not cfg.is_vector and obs_shape != cfg.obs.shape:
+        raise EnvError(f"{env_id} gives observations {obs_shape}, the network expects {cfg.obs.shape}")
+    if not resume:
+        atomic_write_json(
+            run_file,
+            {
+                "format": RUN_FORMAT,
+                "env_id": env_id,
+                "model": model_desc,
+                "preset": preset if isinstance(preset, str) else "custom",
+                "seed": seed,
+                "config": cfg.to_dict(),
+            },
+        )
+
+    torch.manual_seed(seed)
+    adapter = None
+    if ficc is not None:
+        from ..adapter import ActionAdapter
+
+        fc = ficc.config
+        net = EZNetwork(cfg, num_actions, fc.num_codes, fc.code_dim)
+        net.load_ficc({k: v.detach().cpu() for k, v in ficc.state_dict().items()})
+        pretrained = set(net.pretrained_parameter_names())
+        adapter = ActionAdapter(num_actions, fc.num_codes, allow_sharing=num_actions > fc.num_codes)
+        net.set_action_map(adapter.build())
+    else:
+        net = EZNetwork(cfg, num_actions)
+        pretrained = set()
+    learner = Learner(cfg, net, pretrained, device=device, seed=seed)
+    codec, stack = frame_codec(cfg)
+    buffer = ReplayBuffer(codec, stack, cfg.replay_capacity, cfg.priority_alpha, cfg.priority_eps)
+    rng = np.random.default_rng(seed)
+    state: dict[str, Any] = {
+        "env_steps": 0,
+        "episodes": 0,
+        "evaluations": [],
+        "since_adapter": 0,
+        "next_eval": cfg.eval_interval or None,
+        "next_checkpoint": cfg.checkpoint_interval or None,
+        "finished": False,
+    }
+    ckpt = run_dir / "checkpoint"
+    if resume and (ckpt / "state.json").is_file():
+        from safetensors.torch import load_file
+
+        saved = json.loads((ckpt / "state.json").read_text())
+        learner.load_state(load_file(str(ckpt / "learner.safetensors")), saved["learner"])
+        buffer.load(ckpt / "replay.npz")
+        rng.bit_generator.state = saved["rng"]
+        torch.set_rng_state(load_file(str(ckpt / "torch_rng.safetensors"))["state"])
+        state = saved["run"]
+        if adapter is not None and saved.get("adapter") is not None:
+            from ..adapter import ActionAdapter
+
+            adapter = ActionAdapter.from_dict(saved["adapter"])
+            learner.set_action_map(adapter.mapping)
+    elif resume:
+        resume = False  # interrupted before its first checkpoint: start over
+
+    from ..logging_utils import MetricsLogger
+
+    logger = MetricsLogger(run_dir, start_step=state["env_steps"] if resume else 0)
+    game = game_name(env_id) or env_id.replace("/", "_")
+
+    def save_checkpoint() -> None:
+        from safetensors.torch import save_file
+
+        tensors, learner_meta = learner.state()
+        with atomic_dir(ckpt) as tmp:
+            save_file(tensors, str(tmp / "learner.safetensors"))
+            save_file({"state": torch.get_rng_state()}, str(tmp / "torch_rng.safetensors"))
+            buffer.save(tmp / "replay.npz")
+            saved = {
+                "learner": learner_meta,
+                "rng": rng.bit_generator.state,
+                "run": state,
+                "adapter": adapter.to_dict() if adapter is not None else None,
+            }
+            (tmp / "state.json").write_text(json.dumps(saved) + "\n")
+        if adapter is not None:
+            adapter.save(run_dir / "adapters" / f"{game}.json")
+
+    collector = (
+        None
+        if state["finished"]
+        else Collector(cfg, make_env_fns(env_id, cfg, True, cfg.num_envs), num_actions)
+    )
+    eval_fns = make_env_fns(env_id, cfg, False, min(cfg.eval_envs, cfg.eval_episodes))
+
+    def run_eval(tag: str) -> dict[str, Any]:
+        index = len(state["evaluations"])
+        returns = evaluate(
+            cfg, eval_fns, learner.net, cfg.eval_episodes, seed=seed * 7919 + 100_003 * (index + 1)
+        )
+        summary = _summary(env_id, state["env_steps"], learner.step, returns)
+        state["evaluations"].append({**summary, "tag": tag})
+        logger.log(
+            state["env_steps"], {"eval/mean_return": summary["mean_return"], "eval/hns": summary["hns"]}
+        )
+        return summary
+
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=cfg.env_steps, initial=state["env_steps"], disable=not progress, unit="step", dynamic_ncols=True
+    )
+    recent: deque[float] = deque(maxlen=20)
+    sums: dict[str, float] = {}
+    count = 0
+    t_start = time.perf_counter()
+    env_t0, learn_t0 = state["env_steps"], learner.step
+    needs_reset = True
+    try:
+        while collector is not None and (state["env_steps"] < cfg.env_steps or collector.draining):
+            if needs_reset:
+                collector.reset([int(s) for s in rng.integers(0, 2**31 - 1, size=cfg.num_envs)])
+                needs_reset = False
+            remaining = cfg.env_steps - state["env_steps"]
+            if remaining > 0:
+                warm = state["env_steps"] < cfg.random_steps
+                temp = temperature(cfg, learner.step / cfg.learner_steps)
+                res = collector.step(learner.selfplay_net, rng, temp, warm, limit=remaining)
+                for block in res.blocks:
+                    buffer.push(block)
+                state["env_steps"] += res.transitions
+                bar.update(res.transitions)
+                if res.episode_returns:
+                    state["episodes"] += len(res.episode_returns)
+                    recent.extend(res.episode_returns)
+                    logger.log(
+                        state["env_steps"],
+                        {
+                            "selfplay/return": float(np.mean(res.episode_returns)),
+                            "selfplay/length": float(np.mean(res.episode_lengths)),
+                            "selfplay/episodes": state["episodes"],
+                        },
+                    )
+                if adapter is not None and res.actions is not None:
+                    codes = latent_codes(ficc, res.obs, res.next_obs)  # type: ignore[arg-type]
+                    adapter.update(res.actions, codes)
+                    state["since_adapter"] += res.transitions
+                    if state["since_adapter"] >= cfg.adapter_interval:
+                        learner.set_action_map(adapter.build())
+                        state["since_adapter"] = 0
+                        logger.log(state["env_steps"], adapter.stats())
+            # Learner steps due for the transitions collected so far.
+            due = learner_target(cfg, state["env_steps"])
+            while learner.step < due and len(buffer):
+                beta = cfg.priority_beta + (1.0 - cfg.priority_beta) * learner.step / cfg.learner_steps
+                sample = buffer.sample(cfg.batch_size, beta, rng)
+                batch = make_batch(buffer, sample, cfg, learner.target_net, num_actions, rng)
+                priorities, metrics = learner.train_step(batch)
+                buffer.update_priorities(sample.ids, priorities)
+                for key, value in metrics.items():
+                    sums[key] = sums.get(key, 0.0) + value
+                count += 1
+                if learner.step % cfg.log_interval == 0:
+                    elapsed = max(time.perf_counter() - t_start, 1e-9)
+                    record = {k: v / count for k, v in sums.items()}
+                    record.update(
+                        {
+                            "learner_step": learner.step,
+                            "replay/transitions": len(buffer),
+                            "speed/env_steps_per_s": (state["env_steps"] - env_t0) / elapsed,
+                            "speed/learner_steps_per_s": (learner.step - learn_t0) / elapsed,
+                        }
+                    )
+                    logger.log(state["env_steps"], record)
+                    sums, count = {}, 0
+                    bar.set_postfix(learner=learner.step, ret=f"{np.mean(recent):.1f}" if recent else "-")
+            if (
+                state["next_eval"] is not None
+                and state["env_steps"] >= state["next_eval"]
+                and state["env_steps"] < cfg.env_steps
+            ):
+                run_eval("periodic")
+                state["next_eval"] += cfg.eval_interval
+            if state["next_checkpoint"] is not None and state["env_steps"] >= state["next_checkpoint"]:
+                if state["env_steps"] >= cfg.env_steps:
+                    state["next_checkpoint"] = None
+                elif not collector.draining:
+                    collector.drain()
+                if collector.draining and collector.idle:
+                    while state["next_checkpoint"] <= state["env_steps"]:
+                        state["next_checkpoint"] += cfg.checkpoint_interval
+                    save_checkpoint()
+                    needs_reset = True
+                    collector.draining = False
+                    if stop_at_env_step is not None and state["env_steps"] >= stop_at_env_step:
+                        return None
+            if state["env_steps"] >= cfg.env_steps and collector.draining:
+                collector.draining = False
+        # Whatever learner steps the schedule still owes (the last partial pacing window).
+        while learner.step < cfg.learner_steps and len(buffer):
+            beta = cfg.priority_beta + (1.0 - cfg.priority_beta) * learner.step / cfg.learner_steps
+            sample = buffer.sample(cfg.batch_size, beta, rng)
+            priorities, _ = learner.train_step(
+                make_batch(buffer, sample, cfg, learner.target_net, num_actions, rng)
+            )
+            buffer.update_priorities(sample.ids, priorities)
+        if not state["finished"]:
+            final = run_eval("final")
+            state["finished"] = True
+            save_checkpoint()
+        else:
+            final = next(e for e in reversed(state["evaluations"]) if e["tag"] == "final")
+        adapter_dict = adapter.to_dict() if adapter is not None else None
+        save_agent(learner.net, run_dir / "agent", env_id, adapter_dict)
+        elapsed = time.perf_counter() - t_start
+        results = {
+            "env_id": env_id,
+            "game": game_name(env_id),
+            "model": model_desc,
+            "seed": seed,
+            "env_steps": state["env_steps"],
+            "learner_steps": learner.step,
+            "episodes": state["episodes"],
+            "final": final,
+            "evaluations": state["evaluations"],
+            "adapter": {"game": game, "mapping": adapter.mapping, **adapter.stats()}
+            if adapter is not None
+            else None,
+            "agent": "agent",
+            "wall_time_s_this_session": elapsed,
+        }
+        atomic_write_json(run_dir / "results.json", results)
+        return results
+    finally:
+        bar.close()
+        logger.close()
+        if collector is not None:
+            collector.close()
+
+
+__all__ = ["build_config", "finetune", "learner_target", "load_agent", "make_env_fns", "save_agent"]
