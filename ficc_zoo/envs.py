@@ -17,6 +17,7 @@ Other environments with image observations go through :func:`ficc_zoo.preprocess
 
 from __future__ import annotations
 
+import os
 import re
 import warnings
 from collections.abc import Callable
@@ -229,13 +230,15 @@ def make_atari_vector_env(
     noop_max: int = 30,
     max_episode_steps: int | None = None,
     backend: VectorBackend = "auto",
-    num_threads: int = 0,
+    num_threads: int | None = None,
 ) -> VectorEnv:
     """``num_envs`` Atari envs with the protocol of :func:`make_atari_env`, observations (N, *obs.shape).
 
     ``backend``: ``ale`` (ale-py's C++ vector env, the ``auto`` choice), or Gymnasium's ``sync`` /
     ``async`` vector envs over :func:`make_atari_env`. All use next-step autoreset. ``seed`` seeds
-    sub-env i with ``seed + i``.
+    sub-env i with ``seed + i``. ``num_threads``: ale-py's worker threads (0: one per core); the default
+    is 1 on machines with at most 2 cores, where more workers wait on the caller's own thread and
+    torch's (measured: 786 vs 457 steps/s for 8 envs interleaved with encoding), else 0.
     """
     if num_envs < 1:
         raise EnvError(f"num_envs={num_envs} must be >= 1")
@@ -256,7 +259,7 @@ def make_atari_vector_env(
         venv = AtariVectorEnv(
             game.rom,
             num_envs,
-            num_threads=num_threads,
+            num_threads=_ale_threads(num_threads),
             max_num_frames_per_episode=steps * obs.frame_skip,
             repeat_action_probability=0.0,
             img_height=obs.height,
@@ -287,6 +290,12 @@ def make_atari_vector_env(
         venv.reset(seed=seed)
         venv.action_space.seed(seed)
     return venv
+
+
+def _ale_threads(requested: int | None) -> int:
+    if requested is not None:
+        return requested
+    return 1 if (os.cpu_count() or 1) <= 2 else 0
 
 
 class VectorChannels(VectorObservationWrapper):

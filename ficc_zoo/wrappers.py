@@ -348,9 +348,12 @@ class FICCVectorWrapper(VectorWrapper):
                 target = state.clone()
                 finals = np.stack([np.asarray(info["final_obs"][i]) for i in np.flatnonzero(done)])
                 target[torch.from_numpy(done).to(state.device)] = self.core.encode(finals)
-        idx = torch.from_numpy(np.flatnonzero(valid)).to(state.device)
         codes = np.full(self.num_envs, -1, dtype=np.int64)
-        codes[valid] = self.core.latent_codes(self._state[idx], target[idx])
+        if valid.all():
+            codes[:] = self.core.latent_codes(self._state, target)
+        else:
+            idx = torch.from_numpy(np.flatnonzero(valid)).to(state.device)
+            codes[valid] = self.core.latent_codes(self._state[idx], target[idx])
         self.core.count(real[valid], codes[valid])
         adapter_codes = np.full(self.num_envs, -1, dtype=np.int64)
         adapter_codes[valid] = self.core.adapter_codes(real[valid])
