@@ -21,6 +21,7 @@ from ficc_zoo.errors import ConfigError, DataError
 from ficc_zoo.ez.mcts import (
     MCTSConfig,
     RecurrentOutput,
+    SearchWorkspace,
     batched_search,
     default_reset_lstm,
     default_stack,
@@ -294,6 +295,46 @@ def test_torch_states_and_explicit_stack_match_numpy_states() -> None:
     for res in (got, plain):
         np.testing.assert_array_equal(res.visit_counts, ref.visit_counts)
         np.testing.assert_array_equal(res.root_values, ref.root_values)
+
+
+def test_workspace_reuse_and_custom_reset_give_the_same_search() -> None:
+    """One workspace reused by searches of different sizes and state types, and an explicit
+    reset_lstm callable, change nothing: stale memory from an earlier search never leaks in."""
+    cfg = MCTSConfig(num_simulations=30, lstm_horizon=2)
+    ws = SearchWorkspace()
+    runs = []
+    for seed, B, A in ((0, 5, 6), (1, 3, 4), (0, 5, 6), (2, 7, 6)):
+        model = ToyModel(seed, A, logit_scale=4.0)
+        vp, logits, hidden, lstm = _roots(model, B, seed)
+        fresh = batched_search(np.zeros(B), vp, logits, hidden, lstm, model.recurrent_fn, cfg)
+        t_lstm = (torch.from_numpy(lstm[0]), torch.from_numpy(lstm[1]))
+        reused = batched_search(
+            np.zeros(B),
+            vp,
+            logits,
+            torch.from_numpy(hidden),
+            t_lstm,
+            model.torch_recurrent_fn,
+            cfg,
+            workspace=ws,
+        )
+        again = batched_search(
+            np.zeros(B),
+            vp,
+            logits,
+            hidden,
+            lstm,
+            model.recurrent_fn,
+            cfg,
+            reset_lstm=default_reset_lstm,
+            workspace=ws,
+        )
+        for res in (reused, again):
+            np.testing.assert_array_equal(res.visit_counts, fresh.visit_counts)
+            np.testing.assert_array_equal(res.root_values, fresh.root_values)
+            np.testing.assert_array_equal(res.q_values, fresh.q_values)
+        runs.append(fresh.visit_counts)
+    np.testing.assert_array_equal(runs[0], runs[2])
 
 
 def test_lstm_is_zeroed_below_every_horizon_and_root_state_is_kept() -> None:

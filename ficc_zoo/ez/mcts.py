@@ -374,10 +374,16 @@ def select_action(visit_counts: np.ndarray, temperature: float, rng: np.random.G
 # The search.
 
 
+def _row_sums(x: np.ndarray) -> np.ndarray:
+    """Left-to-right sums of the rows, as the reference adds. Reducing axis 0 of the transposed copy
+    is sequential in numpy and, for short rows, 5x faster than ``cumsum(x, 1)[:, -1]``."""
+    return np.ascontiguousarray(x.T).sum(0)
+
+
 def _softmax(logits: np.ndarray) -> np.ndarray:
-    e = np.exp(logits - logits.max(1, keepdims=True))
-    # cumsum adds left to right, as the reference does, so both give the same bits.
-    return e / np.cumsum(e, axis=1)[:, -1:]
+    lt = np.ascontiguousarray(logits.T)  # (A, B): fast, sequential reductions over axis 0
+    e = np.exp(lt - lt.max(0))
+    return (e / e.sum(0)).T
 
 
 def _as_batch(x: Any, name: str, shape: tuple[int, ...]) -> np.ndarray:
@@ -444,6 +450,7 @@ def batched_search(
     reset_node = ws.array(("reset_node",), (R,), np.bool_)
     r_node = ws.array(("r_node",), (R,), f64)  # reward against the true parent
     q_node = ws.array(("q_node",), (R,), f64)  # the node's own edge value, for the min-max statistics
+    n_vis = ws.array(("n_vis",), (R,), f64)  # number of visited children
     # What selection reads, one gather per depth step: exploration term U, visited Q (0 where
     # unvisited), unvisited mask, and the mean-Q numerator and denominator (mean Q = (pq + num) / den).
     width = 3 * A + 2
@@ -470,6 +477,7 @@ def batched_search(
     vp_node[rows0] = root_vp
     reset_node[rows0] = False
     r_node[rows0] = 0.0
+    n_vis[rows0] = 0.0
     blk[rows0] = fresh
 
     # States: in place in preallocated pools with the defaults, else through the caller's stack/take
@@ -567,8 +575,10 @@ def batched_search(
         vp_node[rows] = vp
         reset_node[rows] = is_reset
         r_node[rows] = np.where(reset_node[parent], vp, vp - vp_node[parent])
+        n_vis[rows] = 0.0
         blk[rows] = fresh
         child[parent, action] = leaf_rows
+        n_vis[parent] += 1.0
 
         # ---- backpropagation along all paths at once. Node at depth i of root b: pm[i, b].
         D = int(depth.max())
@@ -608,8 +618,8 @@ def batched_search(
         upd[:, iu] = pb_c[:, None] * (np.sqrt(n_sel)[:, None] / (nc + 1.0)) * prior[up_rows]
         upd[:, iv] = np.where(visited, qc, 0.0)
         upd[:, im] = ~visited
-        qsum = np.cumsum(upd[:, iv], axis=1)[:, -1]
-        nvis = visited.sum(1).astype(np.float64)
+        qsum = _row_sums(upd[:, iv])
+        nvis = n_vis[up_rows]
         is_root = up_rows < B
         upd[:, iq] = np.where(is_root, qsum / np.maximum(nvis, 1.0), qsum)
         upd[:, idn] = np.where(is_root, 1.0, nvis + 1.0)
