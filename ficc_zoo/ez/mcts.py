@@ -259,52 +259,72 @@ class SearchWorkspace:
         self._store.clear()
 
 
+def _numpy_view(x: Any) -> np.ndarray | None:
+    """The numpy array behind a CPU tensor (or the array itself), None for other devices/dtypes."""
+    if not _is_torch(x):
+        return np.asarray(x)
+    if x.device.type == "cpu" and x.dtype in _NUMPY_DTYPES:
+        return np.asarray(x.detach().numpy())
+    return None
+
+
 class _StatePool:
     """The default state pool: every simulation's batch is copied into slot ``k`` of a buffer with
     room for all simulations (``[S + 1, B, ...]``; ``[L, S + 1, B, ...]`` inside tuples), so each
-    simulation's parents are one gather by flat index ``k * B + b``, into a reused buffer."""
+    simulation's parents are one gather by flat index ``k * B + b``, into a reused buffer.
+
+    CPU tensors are moved through their numpy views: numpy copies on one thread, where torch's
+    intra-op threads spin and, on a busy machine, made a search 30x slower."""
 
     def __init__(self, name: str, root: Any, capacity: int, ws: SearchWorkspace) -> None:
         self.is_tuple = isinstance(root, tuple | list)
         self.kind = type(root) if self.is_tuple else None
         members = list(root) if self.is_tuple else [root]
-        self.dim = 1 if self.is_tuple else 0
-        self.ws, self.name = ws, name
-        self.pools: list[Any] = []
+        self.dim = d = 1 if self.is_tuple else 0
+        self.ws, self.name, self.capacity = ws, name, capacity
+        self.pools: list[Any] = []  # as the caller's type; numpy views where possible below
+        self.pools_np: list[np.ndarray | None] = []
         self.merged: list[Any] = []
+        self.merged_np: list[np.ndarray | None] = []
         self.dst: list[Any] = []
+        self.dst_np: list[np.ndarray | None] = []
         for i, m in enumerate(members):
-            d = self.dim
             shape = (*m.shape[:d], capacity, *m.shape[d:])
             pool = ws.like((name, "pool", i, tuple(m.shape[:d]), tuple(m.shape[d + 1 :])), shape, m)
             self.pools.append(pool)
+            self.pools_np.append(_numpy_view(pool))
             merged_shape = (*m.shape[:d], capacity * m.shape[d], *m.shape[d + 1 :])
             self.merged.append(pool.reshape(merged_shape))
+            self.merged_np.append(_numpy_view(self.merged[-1]))
         self.put(0, root)
+
+    def _slot(self, i: int, k: int) -> tuple[Any, np.ndarray | None]:
+        pool, pool_np = self.pools[i], self.pools_np[i]
+        if self.dim:
+            return pool[:, k], (pool_np[:, k] if pool_np is not None else None)
+        return pool[k], (pool_np[k] if pool_np is not None else None)
 
     def put(self, k: int, batch: Any) -> None:
         members = list(batch) if self.is_tuple else [batch]
         if len(members) != len(self.pools):
             raise DataError(f"recurrent {self.name} has {len(members)} parts, the roots' {len(self.pools)}")
-        for pool, m in zip(self.pools, members):
-            if _is_torch(m):
-                m = m.detach()
-            if self.dim:
-                pool[:, k] = m
+        for i, m in enumerate(members):
+            slot, slot_np = self._slot(i, k)
+            src = _numpy_view(m) if slot_np is not None else None
+            if slot_np is not None and src is not None:
+                np.copyto(slot_np, src)
             else:
-                pool[k] = m
+                slot.copy_(m.detach()) if _is_torch(slot) else np.copyto(slot, np.asarray(m))
 
     def zero(self, k: int, mask: np.ndarray) -> None:
         """Zero the states of slot ``k`` where ``mask`` holds (the LSTM reset at a horizon)."""
         rows = np.flatnonzero(mask)
-        for pool in self.pools:
-            if _is_torch(pool):
-                idx = _index_like(rows, pool)
-                (pool[:, k] if self.dim else pool[k]).index_fill_(0 if not self.dim else 1, idx, 0)
-            elif self.dim:
-                pool[:, k, rows] = 0
+        for i in range(len(self.pools)):
+            slot, slot_np = self._slot(i, k)
+            if slot_np is not None:
+                slot_np[(slice(None),) * self.dim + (rows,)] = 0
             else:
-                pool[k, rows] = 0
+                slot.index_fill_(self.dim, _index_like(rows, slot), 0)
 
     def gather(self, flat: np.ndarray) -> Any:
         if not self.dst:
@@ -313,16 +333,17 @@ class _StatePool:
                 shape = list(merged.shape)
                 shape[self.dim] = flat.shape[0]
                 self.dst.append(self.ws.like((self.name, "gather", i), tuple(shape), merged))
+                self.dst_np.append(_numpy_view(self.dst[-1]))
         idx: Any = None
-        for merged, dst in zip(self.merged, self.dst):
-            if _is_torch(merged):
+        for merged, merged_np, dst, dst_np in zip(self.merged, self.merged_np, self.dst, self.dst_np):
+            if merged_np is not None and dst_np is not None:
+                # mode="clip" lets numpy write straight into dst; the indices are in range anyway.
+                np.take(merged_np, flat, axis=self.dim, out=dst_np, mode="clip")
+            else:
                 import torch
 
                 idx = _index_like(flat, merged) if idx is None else idx
                 torch.index_select(merged, self.dim, idx, out=dst)
-            else:
-                # mode="clip" lets numpy write straight into dst; the indices are in range anyway.
-                np.take(merged, flat, axis=self.dim, out=dst, mode="clip")
         if self.is_tuple:
             assert self.kind is not None
             return self.kind(self.dst)
