@@ -78,12 +78,11 @@ class ToyModel:
         return RecurrentOutput(value, vp, logits, nh, (nhl[None], nc[None]))
 
     def torch_recurrent_fn(self, hidden: Any, lstm: Any, actions: np.ndarray) -> RecurrentOutput:
-        """The same model with torch states, as the EfficientZero networks hand them over."""
+        """The same model with torch states and outputs, as the EfficientZero networks hand them over."""
         h, c = lstm
         value, vp, logits, nh, nhl, nc = self.step(hidden.numpy(), h[0].numpy(), c[0].numpy(), actions)
-        return RecurrentOutput(
-            value, vp, logits, torch.from_numpy(nh), (torch.from_numpy(nhl[None]), torch.from_numpy(nc[None]))
-        )
+        t = torch.from_numpy
+        return RecurrentOutput(t(value), t(vp), t(logits), t(nh), (t(nhl[None]), t(nc[None])))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -407,10 +407,15 @@ def _softmax(logits: np.ndarray) -> np.ndarray:
     return (e / e.sum(0)).T
 
 
-def _as_batch(x: Any, name: str, shape: tuple[int, ...]) -> np.ndarray:
+def _float64(x: Any) -> np.ndarray:
+    """Network outputs as float64 numpy, whether numpy or torch on any device."""
     if _is_torch(x):
         x = x.detach().cpu().numpy()
-    arr = np.asarray(x, dtype=np.float64)
+    return np.asarray(x, dtype=np.float64)
+
+
+def _as_batch(x: Any, name: str, shape: tuple[int, ...]) -> np.ndarray:
+    arr = _float64(x)
     if arr.shape != shape:
         if arr.size == math.prod(shape):
             return arr.reshape(shape)
@@ -444,7 +449,7 @@ def batched_search(
     and the batches handed to ``recurrent_fn`` are reused buffers, valid until it returns.
     ``workspace`` keeps that memory between calls (see :class:`SearchWorkspace`).
     """
-    logits = np.asarray(root_policy_logits, dtype=np.float64)
+    logits = _float64(root_policy_logits)
     if logits.ndim != 2 or logits.shape[1] == 0:
         raise DataError(f"root_policy_logits has shape {logits.shape}; pass (B, A) logits")
     B, A = logits.shape
@@ -483,7 +488,7 @@ def batched_search(
 
     p0 = _softmax(logits)
     if noise is not None:
-        nz = np.asarray(noise, dtype=np.float64)
+        nz = _float64(noise)
         if nz.shape != (B, A):
             raise DataError(f"noise has shape {nz.shape}, expected {(B, A)}; draw it with dirichlet_noise")
         frac = float(config.root_exploration_fraction)
@@ -563,7 +568,7 @@ def batched_search(
         out = recurrent_fn(hidden, lstm, action.copy())
         value = _as_batch(out.value, "recurrent value", (B,))
         vp = _as_batch(out.value_prefix, "recurrent value_prefix", (B,))
-        pl = np.asarray(out.policy_logits, dtype=np.float64)
+        pl = _float64(out.policy_logits)
         if pl.shape != (B, A):
             raise DataError(f"recurrent policy_logits has shape {pl.shape}, expected {(B, A)}")
         is_reset = depth % horizon == 0
