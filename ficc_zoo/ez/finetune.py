@@ -418,17 +418,20 @@ def finetune(
                 state["next_eval"] += cfg.eval_interval
             if state["next_checkpoint"] is not None and state["env_steps"] >= state["next_checkpoint"]:
                 if state["env_steps"] >= cfg.env_steps:
+                    # The budget is spent; the final checkpoint follows the last learner steps.
                     state["next_checkpoint"] = None
-                elif not collector.draining:
-                    collector.drain()
-                if collector.draining and collector.idle:
-                    while state["next_checkpoint"] <= state["env_steps"]:
-                        state["next_checkpoint"] += cfg.checkpoint_interval
-                    save_checkpoint()
-                    needs_reset = True
                     collector.draining = False
-                    if stop_at_env_step is not None and state["env_steps"] >= stop_at_env_step:
-                        return None
+                else:
+                    if not collector.draining:
+                        collector.drain()
+                    if collector.idle:
+                        while state["next_checkpoint"] <= state["env_steps"]:
+                            state["next_checkpoint"] += cfg.checkpoint_interval
+                        save_checkpoint()
+                        needs_reset = True
+                        collector.draining = False
+                        if stop_at_env_step is not None and state["env_steps"] >= stop_at_env_step:
+                            return None
             if state["env_steps"] >= cfg.env_steps and collector.draining:
                 collector.draining = False
         # Whatever learner steps the schedule still owes (the last partial pacing window).

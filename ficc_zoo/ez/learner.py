@@ -186,14 +186,14 @@ class Learner:
             ("selfplay.", self.selfplay_net),
         ):
             for k, v in module.state_dict().items():
-                tensors[prefix + k] = v.detach().cpu().contiguous()
+                tensors[prefix + k] = v.detach().cpu().clone()
         opt = self.optimizer.state_dict()
         opt_meta: dict[str, Any] = {"param_groups": opt["param_groups"], "state": {}}
         for idx, st in opt["state"].items():
             meta = {}
             for name, value in st.items():
                 if torch.is_tensor(value):
-                    tensors[f"optim.{idx}.{name}"] = value.detach().cpu().contiguous()
+                    tensors[f"optim.{idx}.{name}"] = value.detach().cpu().clone()
                 else:
                     meta[name] = value
             opt_meta["state"][str(idx)] = meta
@@ -211,7 +211,8 @@ class Learner:
         for key, value in tensors.items():
             if key.startswith("optim."):
                 _, idx, name = key.split(".", 2)
-                state.setdefault(int(idx), {})[name] = value.to(self.device)
+                # A copy: optimiser buffers are updated in place and must not alias the caller's tensors.
+                state.setdefault(int(idx), {})[name] = value.to(self.device, copy=True)
         for idx, extra in opt_meta["state"].items():
             state.setdefault(int(idx), {}).update(extra)
         self.optimizer.load_state_dict({"state": state, "param_groups": opt_meta["param_groups"]})
