@@ -65,13 +65,12 @@ def time_search(
     cfg = MCTSConfig(num_simulations=simulations)
     times: list[float] = []
     cpu: list[float] = []
-    workspace = SearchWorkspace()
     for r in range(repeats + 1):  # the first run warms up allocators and caches
         net = TrivialNet(roots, actions, simulations, seed + r)
         value, vp, logits, hidden, lstm = make_roots(roots, actions, states, seed + r)
         noise = dirichlet_noise(np.random.default_rng(seed + r), roots, actions, cfg.root_dirichlet_alpha)
         t, c = time.perf_counter(), time.process_time()
-        ws = None if fresh else workspace
+        ws = SearchWorkspace() if fresh else None  # None: the thread's reused workspace
         batched_search(value, vp, logits, hidden, lstm, net, cfg, noise=noise, workspace=ws)
         if r:
             times.append((time.perf_counter() - t) * 1e3)
@@ -109,7 +108,7 @@ def main() -> None:
 
     print(
         f"# {args.simulations} simulations, {args.actions} actions, states={args.states}, "
-        f"torch threads={args.threads}, {'fresh memory' if args.fresh else 'one SearchWorkspace'}"
+        f"torch threads={args.threads}, {'fresh memory' if args.fresh else 'reused workspace'}"
     )
     print(
         "| roots | median ms | min ms | median CPU ms | us per root | reference (C++ + glue) ms | target ms |"

@@ -305,7 +305,9 @@ def test_workspace_reuse_and_custom_reset_give_the_same_search() -> None:
     for seed, B, A in ((0, 5, 6), (1, 3, 4), (0, 5, 6), (2, 7, 6)):
         model = ToyModel(seed, A, logit_scale=4.0)
         vp, logits, hidden, lstm = _roots(model, B, seed)
-        fresh = batched_search(np.zeros(B), vp, logits, hidden, lstm, model.recurrent_fn, cfg)
+        fresh = batched_search(
+            np.zeros(B), vp, logits, hidden, lstm, model.recurrent_fn, cfg, workspace=SearchWorkspace()
+        )
         t_lstm = (torch.from_numpy(lstm[0]), torch.from_numpy(lstm[1]))
         reused = batched_search(
             np.zeros(B),
@@ -334,6 +336,9 @@ def test_workspace_reuse_and_custom_reset_give_the_same_search() -> None:
             np.testing.assert_array_equal(res.q_values, fresh.q_values)
         runs.append(fresh.visit_counts)
     np.testing.assert_array_equal(runs[0], runs[2])
+    assert ws.nbytes() > 0
+    ws.clear()
+    assert ws.nbytes() == 0
 
 
 def test_lstm_is_zeroed_below_every_horizon_and_root_state_is_kept() -> None:

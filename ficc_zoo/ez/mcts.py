@@ -41,6 +41,7 @@ per-node implementation reproduces the visit counts exactly (``tests/test_mcts.p
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
@@ -61,6 +62,7 @@ __all__ = [
     "default_take",
     "dirichlet_noise",
     "select_action",
+    "thread_workspace",
 ]
 
 
@@ -130,6 +132,12 @@ def _is_torch(x: Any) -> bool:
     return type(x).__module__.startswith("torch")
 
 
+def _rebuild(like: Any, items: list[Any]) -> Any:
+    """A tuple/list of the same type as ``like`` (NamedTuples included) holding ``items``."""
+    kind = type(like)
+    return kind._make(items) if hasattr(kind, "_make") else kind(items)
+
+
 def _torch_empty(shape: tuple[int, ...], like: Any) -> Any:
     """An uninitialised tensor like ``like``. On the CPU the memory comes from numpy, which asks the
     kernel for huge pages on large blocks: first-touch page faults of fresh 10-700 MB pools and
@@ -166,7 +174,7 @@ def default_stack(batches: Sequence[Any]) -> Any:
     if first is None:
         return None
     if isinstance(first, tuple | list):
-        return type(first)(_stack_member([b[i] for b in batches], 1) for i in range(len(first)))
+        return _rebuild(first, [_stack_member([b[i] for b in batches], 1) for i in range(len(first))])
     return _stack_member(batches, 0)
 
 
@@ -186,7 +194,7 @@ def default_take(pool: Any, sim_idx: np.ndarray, batch_idx: np.ndarray) -> Any:
     if isinstance(pool, tuple | list):
         flat = sim_idx * pool[0].shape[2] + batch_idx
         idx = _index_like(flat, pool[0])
-        return type(pool)(_take_flat(x, idx, 1) for x in pool)
+        return _rebuild(pool, [_take_flat(x, idx, 1) for x in pool])
     return _take_flat(pool, _index_like(sim_idx * pool.shape[1] + batch_idx, pool), 0)
 
 
@@ -208,7 +216,7 @@ def default_reset_lstm(lstm: Any, mask: np.ndarray) -> Any:
     if lstm is None:
         return None
     if isinstance(lstm, tuple | list):
-        return type(lstm)(_zero_rows(x, mask, 1) for x in lstm)
+        return _rebuild(lstm, [_zero_rows(x, mask, 1) for x in lstm])
     return _zero_rows(lstm, mask, 0)
 
 
@@ -221,12 +229,13 @@ def _zero_rows(x: Any, mask: np.ndarray, dim: int) -> Any:
 
 
 class SearchWorkspace:
-    """Memory that :func:`batched_search` may keep between calls: the state pools, the gather
-    buffers and the tree arrays, each grown to the largest search so far.
+    """Memory that :func:`batched_search` keeps between calls: the state pools, the gather buffers
+    and the tree arrays, each grown to the largest search so far.
 
-    Without one every search allocates afresh, and on the CPU first-touch page faults of a fresh
-    pool (about 1 GB for 1,536 EfficientZero roots) can cost more than the search. Keep one per
-    thread that searches (self-play, reanalysis); never share one between concurrent searches.
+    Allocating afresh costs more than the search at large batches on the CPU (first-touch page
+    faults of a pool of about 1 GB for 1,536 EfficientZero roots: 2.7x the CPU time of a search that
+    reuses it), so by default every thread reuses its own workspace (:func:`thread_workspace`).
+    Pass a new one to each call to opt out; never share one between concurrent searches.
     """
 
     def __init__(self) -> None:
@@ -258,6 +267,24 @@ class SearchWorkspace:
         """Release everything."""
         self._store.clear()
 
+    def nbytes(self) -> int:
+        """Bytes held (numpy and torch buffers, on any device)."""
+        return sum(
+            b.nbytes if isinstance(b, np.ndarray) else b.numel() * b.element_size()
+            for b in self._store.values()
+        )
+
+
+_THREAD = threading.local()
+
+
+def thread_workspace() -> SearchWorkspace:
+    """The workspace :func:`batched_search` uses in this thread when it is given none."""
+    ws = getattr(_THREAD, "workspace", None)
+    if ws is None:
+        ws = _THREAD.workspace = SearchWorkspace()
+    return ws
+
 
 def _numpy_view(x: Any) -> np.ndarray | None:
     """The numpy array behind a CPU tensor (or the array itself), None for other devices/dtypes."""
@@ -278,7 +305,7 @@ class _StatePool:
 
     def __init__(self, name: str, root: Any, capacity: int, ws: SearchWorkspace) -> None:
         self.is_tuple = isinstance(root, tuple | list)
-        self.kind = type(root) if self.is_tuple else None
+        self.like = root
         members = list(root) if self.is_tuple else [root]
         self.dim = d = 1 if self.is_tuple else 0
         self.ws, self.name, self.capacity = ws, name, capacity
@@ -344,10 +371,7 @@ class _StatePool:
 
                 idx = _index_like(flat, merged) if idx is None else idx
                 torch.index_select(merged, self.dim, idx, out=dst)
-        if self.is_tuple:
-            assert self.kind is not None
-            return self.kind(self.dst)
-        return self.dst[0]
+        return _rebuild(self.like, list(self.dst)) if self.is_tuple else self.dst[0]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -447,7 +471,7 @@ def batched_search(
     LSTM states of the new nodes that start a horizon. The defaults handle torch tensors, numpy arrays
     and tuples of them (batch in dim 1 inside tuples); with both defaults the pool is filled in place
     and the batches handed to ``recurrent_fn`` are reused buffers, valid until it returns.
-    ``workspace`` keeps that memory between calls (see :class:`SearchWorkspace`).
+    ``workspace`` holds the memory between calls; None uses this thread's (see :class:`SearchWorkspace`).
     """
     logits = _float64(root_policy_logits)
     if logits.ndim != 2 or logits.shape[1] == 0:
@@ -464,7 +488,7 @@ def batched_search(
     R = M * B  # rows
     arangeB = np.arange(B)
 
-    ws = workspace if workspace is not None else SearchWorkspace()
+    ws = workspace if workspace is not None else thread_workspace()
     f64 = np.float64
     prior = ws.array(("prior",), (R, A), f64)
     n_child = ws.array(("n_child",), (R, A), f64)  # visits of each child edge
