@@ -5,10 +5,11 @@ For each number of envs N it measures, in agent steps (or images) per second:
 - raw:     the unwrapped env (N = 1: Gymnasium AtariPreprocessing + stack; N > 1: ale-py's AtariVectorEnv),
 - encode:  R alone on a batch of N observations,
 - lag:     R plus the LAG on a batch of N (what the wrapper has to compute per step),
-- wrapped: ``ficc_zoo.make_env(..., num_envs=N)`` stepping random actions,
+- wrapped: ``ficc_zoo.make_env(..., num_envs=N)`` stepping random actions (and with
+  ``infer_latent_actions=False``: R only),
 
 and the ratio wrapped / floor with floor = 1 / (1/raw + 1/encode) (target >= 0.8). Each number is the
-median of ``--repeats`` timed runs. Run by hand, e.g.::
+median over ``--repeats`` rounds that each time all four once (the ratio is taken within a round). Run by hand, e.g.::
 
     python benchmarks/env_throughput.py --envs 1 8 --steps 400 --threads 1
     python benchmarks/env_throughput.py --preset paper --device cuda --envs 1 8 64
@@ -30,17 +31,13 @@ from ficc_zoo import FICCConfig, FICCModel, make_env
 from ficc_zoo.envs import make_atari_env, make_atari_vector_env
 
 
-def median_rate(fn: Callable[[], int], repeats: int, sync: Callable[[], None]) -> float:
-    """Median of items/s over ``repeats`` runs of ``fn`` (which returns how many items it did)."""
-    fn()  # warm-up: allocator, kernels, emulator caches
-    rates = []
-    for _ in range(repeats):
-        sync()
-        t0 = time.perf_counter()
-        n = fn()
-        sync()
-        rates.append(n / (time.perf_counter() - t0))
-    return statistics.median(rates)
+def rate(fn: Callable[[], int], sync: Callable[[], None]) -> float:
+    """Items/s of one run of ``fn`` (which returns how many items it did)."""
+    sync()
+    t0 = time.perf_counter()
+    n = fn()
+    sync()
+    return n / (time.perf_counter() - t0)
 
 
 def measure(
@@ -90,26 +87,42 @@ def measure(
         return iters * n
 
     extra = {"num_threads": ale_threads} if n > 1 else {}
-    wrapped_env = make_env(game, model=model, num_envs=n, seed=0, **extra)
-    wrapped_env.reset(seed=0)
 
-    def wrapped() -> int:
-        for _ in range(iters):
-            if n == 1:
-                _, _, term, trunc, _ = wrapped_env.step(int(rng.integers(4)))
-                if term or trunc:
-                    wrapped_env.reset()
-            else:
-                wrapped_env.step(rng.integers(0, 4, size=n))
-        return iters * n
+    def stepper(infer: bool) -> Callable[[], int]:
+        env = make_env(game, model=model, num_envs=n, seed=0, infer_latent_actions=infer, **extra)
+        env.reset(seed=0)
 
+        def run() -> int:
+            for _ in range(iters):
+                if n == 1:
+                    _, _, term, trunc, _ = env.step(int(rng.integers(4)))
+                    if term or trunc:
+                        env.reset()
+                else:
+                    env.step(rng.integers(0, 4, size=n))
+            return iters * n
+
+        return run
+
+    parts = {
+        "raw": raw,
+        "encode": encode,
+        "encode+lag": encode_lag,
+        "wrapped": stepper(True),
+        "wrapped-no-lag": stepper(False),
+    }
+    for fn in parts.values():
+        fn()  # warm-up: allocator, kernels, emulator caches
+    # Rounds interleave the four measurements, so that load from other jobs hits them alike; the ratio
+    # is taken within each round, then the median over rounds.
+    rounds = [{name: rate(fn, sync) for name, fn in parts.items()} for _ in range(repeats)]
+    for r in rounds:
+        r["floor"] = 1.0 / (1.0 / r["raw"] + 1.0 / r["encode"])
+        r["ratio"] = r["wrapped"] / r["floor"]
+        r["ratio-no-lag"] = r["wrapped-no-lag"] / r["floor"]
     row: dict[str, Any] = {"envs": n}
-    row["raw"] = median_rate(raw, repeats, sync)
-    row["encode"] = median_rate(encode, repeats, sync)
-    row["encode+lag"] = median_rate(encode_lag, repeats, sync)
-    row["wrapped"] = median_rate(wrapped, repeats, sync)
-    row["floor"] = 1.0 / (1.0 / row["raw"] + 1.0 / row["encode"])
-    row["ratio"] = row["wrapped"] / row["floor"]
+    for key in ("raw", "encode", "encode+lag", "wrapped", "wrapped-no-lag", "floor", "ratio", "ratio-no-lag"):
+        row[key] = statistics.median(r[key] for r in rounds)
     return row
 
 
@@ -154,7 +167,8 @@ def main() -> None:
     for r in rows:
         print(
             f"| {r['envs']} | {r['raw']:,.0f} | {r['encode']:,.0f} | {r['encode+lag']:,.0f} | "
-            f"{r['wrapped']:,.0f} | {r['floor']:,.0f} | {r['ratio']:.2f} |"
+            f"{r['wrapped']:,.0f} | {r['wrapped-no-lag']:,.0f} | {r['floor']:,.0f} | {r['ratio']:.2f} | "
+            f"{r['ratio-no-lag']:.2f} |"
         )
     if args.json:
         with open(args.json, "w") as f:

@@ -377,6 +377,7 @@ def make_env(
     include_pixels: bool = False,
     allow_sharing: bool = False,
     adapter_every: int = 1000,
+    infer_latent_actions: bool = True,
     train: bool = True,
     seed: int | None = None,
     **env_kwargs: Any,
@@ -396,6 +397,9 @@ def make_env(
     to the model's ``ObsConfig`` (``frame_skip=`` overrides its frame skip). An env instance or a
     ``VectorEnv`` may be passed instead of an id.
 
+    ``infer_latent_actions=False`` skips the LAG (no ``latent_action``, the adapter stops counting) for
+    agents that only want latent states.
+
     Returns a :class:`~ficc_zoo.wrappers.FICCWrapper` for ``num_envs == 1`` (and env instances), else a
     :class:`~ficc_zoo.wrappers.FICCVectorWrapper`.
     """
@@ -411,6 +415,7 @@ def make_env(
         "latent_actions": latent_actions,
         "include_pixels": include_pixels,
         "allow_sharing": allow_sharing,
+        "infer_latent_actions": infer_latent_actions,
     }
     if isinstance(env_id, VectorEnv):
         return FICCVectorWrapper(env_id, net, **options)

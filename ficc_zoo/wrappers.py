@@ -10,7 +10,8 @@ count ``(a_t, k)`` in an :class:`~ficc_zoo.adapter.ActionAdapter`, and rebuild t
   of a vector sub-env),
 - ``adapter_code``: ``M(a_t)``, the code the adapter assigns to the real action (``-1`` until built).
 
-In latent-action mode the agent acts in ``Discrete(K)``; codes go to real actions through the inverse
+``infer_latent_actions=False`` skips the LAG for agents that only want latent states. In
+latent-action mode the agent acts in ``Discrete(K)``; codes go to real actions through the inverse
 adapter (LAPO-style control in latent space). Build these wrappers with :func:`ficc_zoo.make_env`.
 """
 
@@ -114,6 +115,7 @@ class _LatentCore:
         adapter: Any,
         adapter_every: int,
         allow_sharing: bool,
+        infer_latent_actions: bool = True,
     ) -> None:
         cfg = model.config
         expected = spaces.Box(0, 255, cfg.obs.shape, np.uint8)
@@ -129,6 +131,7 @@ class _LatentCore:
         self.num_actions = _check_action_space(action_space, cfg.num_codes, allow_sharing)
         self.adapter = _resolve_adapter(adapter, self.num_actions, cfg.num_codes, allow_sharing)
         self.adapter_every = adapter_every
+        self.infer_latent_actions = infer_latent_actions
         self.since_build = 0
         self.state_space = spaces.Box(-np.inf, np.inf, cfg.state_shape, np.float32)
 
@@ -142,12 +145,16 @@ class _LatentCore:
 
     @torch.inference_mode()
     def latent_codes(self, state: torch.Tensor, next_state: torch.Tensor) -> np.ndarray:
+        if not self.infer_latent_actions:
+            return np.full(state.shape[0], -1, dtype=np.int64)
         if state.shape[0] == 0:
             return np.zeros(0, dtype=np.int64)
         return self.model.infer_latent_action(state, next_state).code.cpu().numpy().astype(np.int64)
 
     def count(self, actions: np.ndarray, codes: np.ndarray) -> None:
         """Count transitions and rebuild M every ``adapter_every`` of them."""
+        if not self.infer_latent_actions:
+            return
         self.adapter.update(actions, codes)
         self.since_build += int(codes.size)
         if self.since_build >= self.adapter_every:
@@ -187,10 +194,17 @@ class FICCWrapper(gym.Wrapper[Any, Any, np.ndarray, Any], gym.utils.RecordConstr
         latent_actions: bool = False,
         include_pixels: bool = False,
         allow_sharing: bool = False,
+        infer_latent_actions: bool = True,
     ) -> None:
         super().__init__(env)
         self.core = _LatentCore(
-            env.observation_space, env.action_space, model, adapter, adapter_every, allow_sharing
+            env.observation_space,
+            env.action_space,
+            model,
+            adapter,
+            adapter_every,
+            allow_sharing,
+            infer_latent_actions,
         )
         # `env.spec.make()` (used by Gymnasium's checker) rebuilds the wrapper with a copy of the adapter.
         gym.utils.RecordConstructorArgs.__init__(
@@ -201,6 +215,7 @@ class FICCWrapper(gym.Wrapper[Any, Any, np.ndarray, Any], gym.utils.RecordConstr
             latent_actions=latent_actions,
             include_pixels=include_pixels,
             allow_sharing=allow_sharing,
+            infer_latent_actions=infer_latent_actions,
         )
         self.latent_actions = latent_actions
         self.include_pixels = include_pixels
@@ -274,6 +289,7 @@ class FICCVectorWrapper(VectorWrapper):
         latent_actions: bool = False,
         include_pixels: bool = False,
         allow_sharing: bool = False,
+        infer_latent_actions: bool = True,
     ) -> None:
         super().__init__(env)
         self.core = _LatentCore(
@@ -283,6 +299,7 @@ class FICCVectorWrapper(VectorWrapper):
             adapter,
             adapter_every,
             allow_sharing,
+            infer_latent_actions,
         )
         self.latent_actions = latent_actions
         self.include_pixels = include_pixels
@@ -358,7 +375,7 @@ class FICCVectorWrapper(VectorWrapper):
         adapter_codes = np.full(self.num_envs, -1, dtype=np.int64)
         adapter_codes[valid] = self.core.adapter_codes(real[valid])
         info = dict(info)
-        info["latent_action"], info["_latent_action"] = codes, valid.copy()
+        info["latent_action"], info["_latent_action"] = codes, codes >= 0
         info["adapter_code"], info["_adapter_code"] = adapter_codes, valid & (adapter_codes >= 0)
         if self.latent_actions:
             info["real_action"], info["_real_action"] = real, np.ones(self.num_envs, dtype=bool)

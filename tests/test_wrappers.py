@@ -262,3 +262,17 @@ def test_vector_latent_action_mode_and_seeding(tiny_dir: Path) -> None:
         runs.append(np.stack(seq))
         venv.close()
     np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_latent_action_inference_can_be_switched_off(tiny: FICCModel) -> None:
+    env = make_env(GAME, model=tiny, infer_latent_actions=False, seed=0)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (32, 4, 4)
+    info = env.step(1)[4]
+    assert info["latent_action"] == -1
+    assert env.adapter.total == 0
+    venv = make_env(GAME, model=tiny, num_envs=2, infer_latent_actions=False, seed=0)
+    venv.reset(seed=0)
+    info = venv.step(np.array([0, 1]))[4]
+    assert (info["latent_action"] == -1).all() and not info["_latent_action"].any()
+    assert venv.adapter.total == 0
