@@ -423,6 +423,15 @@ def test_zero_simulations_and_bad_inputs() -> None:
 
     with pytest.raises(DataError, match="policy_logits"):
         batched_search(np.zeros(2), vp, logits, hidden, lstm, short_fn, cfg)
+
+    def nan_fn(hid: Any, lst: Any, actions: np.ndarray) -> RecurrentOutput:
+        out = model.recurrent_fn(hid, lst, actions)
+        return out._replace(value=np.full_like(out.value, np.nan))
+
+    with pytest.raises(DataError, match="NaN"):
+        batched_search(np.zeros(2), vp, logits, hidden, lstm, nan_fn, cfg)
+    empty = batched_search(np.zeros(0), np.zeros(0), np.zeros((0, 4)), hidden[:0], None, nan_fn, cfg)
+    assert empty.visit_counts.shape == (0, 4) and empty.root_values.shape == (0,)
     for bad in ({"lstm_horizon": 0}, {"discount": 0.0}, {"num_simulations": -1}, {"min_max_delta": 0.0}):
         with pytest.raises(ConfigError):
             MCTSConfig(**bad)  # type: ignore[arg-type]

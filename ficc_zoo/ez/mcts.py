@@ -438,6 +438,14 @@ def _float64(x: Any) -> np.ndarray:
     return np.asarray(x, dtype=np.float64)
 
 
+def _check_finite(what: str, *arrays: np.ndarray) -> None:
+    # One scalar test per call: a sum is non-finite iff an entry is (short of float64 overflow).
+    if not math.isfinite(sum(float(a.sum()) for a in arrays)):
+        raise DataError(
+            f"the {what} network outputs contain NaN or inf; the network has diverged (check the losses)"
+        )
+
+
 def _as_batch(x: Any, name: str, shape: tuple[int, ...]) -> np.ndarray:
     arr = _float64(x)
     if arr.shape != shape:
@@ -479,6 +487,9 @@ def batched_search(
     B, A = logits.shape
     _as_batch(root_value, "root_value", (B,))
     root_vp = _as_batch(root_value_prefix, "root_value_prefix", (B,))
+    _check_finite("root", root_vp, logits)
+    if B == 0:
+        return SearchResult(np.zeros((0, A), dtype=np.int64), np.zeros(0), np.zeros((0, A)))
     S = config.num_simulations
     gamma = float(config.discount)
     c_base, c_init = float(config.pb_c_base), float(config.pb_c_init)
@@ -595,6 +606,7 @@ def batched_search(
         pl = _float64(out.policy_logits)
         if pl.shape != (B, A):
             raise DataError(f"recurrent policy_logits has shape {pl.shape}, expected {(B, A)}")
+        _check_finite("recurrent", value, vp, pl)
         is_reset = depth % horizon == 0
         any_reset = bool(is_reset.any())
         if pooled:
