@@ -296,6 +296,32 @@ def test_torch_states_and_explicit_stack_match_numpy_states() -> None:
         np.testing.assert_array_equal(res.root_values, ref.root_values)
 
 
+def test_torch_only_dtype_states_take_the_torch_path() -> None:
+    """bfloat16 has no numpy twin, so its pools are torch tensors moved by torch ops, as on a GPU;
+    they must search exactly as the generic stack/take path does with the same states."""
+    model = ToyModel(3, 5, logit_scale=4.0)
+    cfg = MCTSConfig(num_simulations=30, lstm_horizon=2)
+    vp, logits, hidden, lstm = _roots(model, 4, 3)
+    bf = torch.bfloat16
+
+    def bf16_fn(hid: Any, lst: Any, actions: np.ndarray) -> RecurrentOutput:
+        assert hid.dtype == bf and lst[0].dtype == bf
+        value, vp_, pl, nh, nhl, nc = model.step(
+            hid.double().numpy(), lst[0][0].double().numpy(), lst[1][0].double().numpy(), actions
+        )
+        t = torch.from_numpy
+        return RecurrentOutput(value, vp_, pl, t(nh).to(bf), (t(nhl[None]).to(bf), t(nc[None]).to(bf)))
+
+    h0 = torch.from_numpy(hidden).to(bf)
+    l0 = (torch.from_numpy(lstm[0]).to(bf), torch.from_numpy(lstm[1]).to(bf))
+    pooled = batched_search(np.zeros(4), vp, logits, h0, l0, bf16_fn, cfg, workspace=SearchWorkspace())
+    generic = batched_search(
+        np.zeros(4), vp, logits, h0, l0, bf16_fn, cfg, stack=default_stack, take=default_take
+    )
+    np.testing.assert_array_equal(pooled.visit_counts, generic.visit_counts)
+    np.testing.assert_array_equal(pooled.root_values, generic.root_values)
+
+
 def test_workspace_reuse_and_custom_reset_give_the_same_search() -> None:
     """One workspace reused by searches of different sizes and state types, and an explicit
     reset_lstm callable, change nothing: stale memory from an earlier search never leaks in."""
