@@ -45,9 +45,11 @@ def _weights(run: Path) -> dict[str, torch.Tensor]:
 
 
 def test_cartpole_end_to_end_and_exact_resume(tmp_path: Path) -> None:
-    full = finetune("CartPole-v1", tmp_path / "full", None, "cartpole", env_steps=240, overrides=CARTPOLE, progress=False)
+    full = finetune(
+        "CartPole-v1", tmp_path / "full", None, "cartpole", env_steps=240, overrides=CARTPOLE, progress=False
+    )
     assert full is not None
-    assert full["env_steps"] == 240 and full["learner_steps"] == round(7000 * 240 / 30000)
+    assert full["env_steps"] == 240 and full["learner_steps"] == round(2500 * 240 / 20000)
     assert full["final"]["episodes"] == 2 and len(full["final"]["returns"]) == 2
     assert full["final"]["hns"] is None  # CartPole is not an Atari 100k game
     tags = [e["tag"] for e in full["evaluations"]]
@@ -60,13 +62,26 @@ def test_cartpole_end_to_end_and_exact_resume(tmp_path: Path) -> None:
 
     # Interrupted after the checkpoint at 100 env steps, then resumed: the same agent, bit for bit.
     part = tmp_path / "part"
-    assert finetune("CartPole-v1", part, None, "cartpole", env_steps=240, overrides=CARTPOLE, progress=False,
-                    stop_at_env_step=100) is None
+    assert (
+        finetune(
+            "CartPole-v1",
+            part,
+            None,
+            "cartpole",
+            env_steps=240,
+            overrides=CARTPOLE,
+            progress=False,
+            stop_at_env_step=100,
+        )
+        is None
+    )
     assert not (part / "results.json").exists() and (part / "checkpoint" / "replay.npz").is_file()
     resumed = finetune("CartPole-v1", part, None, "cartpole", resume=True, progress=False)
     assert resumed is not None
     assert resumed["final"]["returns"] == full["final"]["returns"]
-    assert [e["mean_return"] for e in resumed["evaluations"]] == [e["mean_return"] for e in full["evaluations"]]
+    assert [e["mean_return"] for e in resumed["evaluations"]] == [
+        e["mean_return"] for e in full["evaluations"]
+    ]
     a, b = _weights(tmp_path / "full"), _weights(part)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
@@ -94,8 +109,15 @@ def test_atari_from_a_ficc_model_fills_the_adapter(tmp_path: Path) -> None:
         log_interval=5,
     )
     run = tmp_path / "run"
-    res = finetune("BreakoutNoFrameskip-v4", run, str(model_dir), "tiny", env_steps=150, overrides=overrides,
-                   progress=False)
+    res = finetune(
+        "BreakoutNoFrameskip-v4",
+        run,
+        str(model_dir),
+        "tiny",
+        env_steps=150,
+        overrides=overrides,
+        progress=False,
+    )
     assert res is not None
     cfg_used = json.loads((run / "run.json").read_text())["config"]
     assert cfg_used["lr_schedule"] == "constant" and cfg_used["obs"]["height"] == 64
@@ -109,7 +131,9 @@ def test_atari_from_a_ficc_model_fills_the_adapter(tmp_path: Path) -> None:
     ficc = FICCModel.from_pretrained(model_dir)
     assert torch.equal(agent.action_codebook, ficc.vq.codebook.weight)
     assert (run / "adapters" / "Breakout.json").is_file()
-    assert res["final"]["hns"] == pytest.approx(human_normalized_score("Breakout", res["final"]["mean_return"]))
+    assert res["final"]["hns"] == pytest.approx(
+        human_normalized_score("Breakout", res["final"]["mean_return"])
+    )
 
 
 def test_pacing_spreads_learner_steps_over_env_steps() -> None:
@@ -136,8 +160,25 @@ def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert "--model is required" in capsys.readouterr().err
     (tmp_path / "r").mkdir()
     (tmp_path / "r" / "run.json").write_text("{}")
-    assert main(["finetune", "CartPole-v1", "--model", "none", "--preset", "cartpole", "--out", str(tmp_path / "r")]) == 2
+    assert (
+        main(
+            [
+                "finetune",
+                "CartPole-v1",
+                "--model",
+                "none",
+                "--preset",
+                "cartpole",
+                "--out",
+                str(tmp_path / "r"),
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--resume" in err[0]
-    assert main(["finetune", "CartPole-v1", "--model", "none", "--out", str(tmp_path / "x"), "--set", "bogus=1"]) == 2
+    assert (
+        main(["finetune", "CartPole-v1", "--model", "none", "--out", str(tmp_path / "x"), "--set", "bogus=1"])
+        == 2
+    )
     assert np.char.startswith(capsys.readouterr().err, "error:")

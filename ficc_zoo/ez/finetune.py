@@ -134,7 +134,8 @@ def _resolve_ficc(model: Any, device: str) -> tuple[Any, str | None]:
     from ..model import FICCModel
 
     if isinstance(model, FICCModel):
-        return model.to(device).eval(), getattr(model, "source", None) and str(model.source) or "<in-memory>"
+        source = getattr(model, "source", None)
+        return model.to(device).eval(), str(source) if source else "<in-memory>"
     from ..registry import load
 
     ficc = load(str(model), device=device)

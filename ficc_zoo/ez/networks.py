@@ -75,6 +75,11 @@ class EZNetwork(nn.Module):
     fine-tuning loop rewrites whenever the action adapter is rebuilt.
     """
 
+    representation: nn.Module
+    dynamics: nn.Module
+    action_codebook: Tensor
+    action_to_code: Tensor
+
     def __init__(self, config: EZConfig, num_actions: int, num_codes: int = 0, code_dim: int = 0):
         super().__init__()
         self.config = config

@@ -67,7 +67,7 @@ def make_batch(
     obs = buffer.observations(block_of.ravel(), plan.obs_positions.ravel())
     obs = obs.reshape(b_count, k1, *obs.shape[1:])
 
-    n_re = int(round(b_count * cfg.reanalyze_ratio))
+    n_re = round(b_count * cfg.reanalyze_ratio)
     root_sel = plan.policy_mask.astype(bool).copy()
     root_sel[n_re:] = False
     boot_sel = plan.bootstrap_positions >= 0

@@ -18,6 +18,7 @@ import io
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -248,7 +249,7 @@ class ReplayBuffer:
     # -- persistence (no pickle: .npz of plain arrays, read with allow_pickle=False) ----------------
     def save(self, path: str | Path) -> None:
         frame_lens = [len(f) for b in self.blocks for f in b.frames]
-        arrays = {
+        arrays: dict[str, Any] = {
             "meta": np.array([self.first_id, len(self.blocks)], dtype=np.int64),
             "priorities": self._priorities,
             "num_steps": np.array([b.num_steps for b in self.blocks], dtype=np.int64),

@@ -81,7 +81,7 @@ class Collector:
         self._lengths = np.zeros(self.num_envs, dtype=np.int64)
 
     def reset(self, seeds: list[int]) -> None:
-        obs, _ = self.env.reset(seed=seeds)
+        obs, _ = self.env.reset(seed=seeds)  # type: ignore[arg-type]  # vector envs take one seed per env
         self.obs = np.asarray(obs)
         for w, o in zip(self.writers, self.obs):
             w.reset(o)
@@ -127,8 +127,8 @@ class Collector:
         done = np.logical_or(terminated, truncated)
         final = next_obs.copy()
         if "final_obs" in info:
-            for i in np.flatnonzero(info.get("_final_obs", done)):
-                final[i] = np.asarray(info["final_obs"][i])
+            for j in np.flatnonzero(info.get("_final_obs", done)).tolist():
+                final[j] = np.asarray(info["final_obs"][j])
         out = StepResult(transitions=len(act_idx))
         for i in act_idx.tolist():
             out.blocks += self.writers[i].step(
@@ -180,7 +180,7 @@ def evaluate(
     rng = np.random.default_rng(seed)
     returns: list[float] = []
     try:
-        obs, _ = env.reset(seed=[seed + i for i in range(n)])
+        obs, _ = env.reset(seed=[seed + i for i in range(n)])  # type: ignore[arg-type]
         obs = np.asarray(obs)
         running = np.zeros(n)
         done_count = [0] * n
@@ -196,7 +196,7 @@ def evaluate(
             obs, rewards, terminated, truncated, _ = env.step(actions)
             obs = np.asarray(obs)
             running += rewards
-            for i in np.flatnonzero(np.logical_or(terminated, truncated)):
+            for i in np.flatnonzero(np.logical_or(terminated, truncated)).tolist():
                 if live[i]:
                     returns.append(float(running[i]))
                     done_count[i] += 1
