@@ -503,7 +503,6 @@ def batched_search(
     f64 = np.float64
     prior = ws.array(("prior",), (R, A), f64)
     n_child = ws.array(("n_child",), (R, A), f64)  # visits of each child edge
-    q_child = ws.array(("q_child",), (R, A), f64)  # r + gamma V(child), meaningful where n_child > 0
     child = ws.array(("child",), (R, A), np.int64)  # row of each child, -1 while unexpanded
     n_node = ws.array(("n_node",), (R,), f64)
     w_node = ws.array(("w_node",), (R,), f64)
@@ -531,7 +530,6 @@ def batched_search(
     rows0 = slice(0, B)
     prior[rows0] = p0
     n_child[rows0] = 0.0
-    q_child[rows0] = 0.0
     child[rows0] = -1
     n_node[rows0] = 1.0
     w_node[rows0] = 0.0
@@ -630,7 +628,6 @@ def batched_search(
         leaf_rows = np.arange(k * B, (k + 1) * B)
         prior[rows] = _softmax(pl)
         n_child[rows] = 0.0
-        q_child[rows] = 0.0
         child[rows] = -1
         n_node[rows] = 1.0
         w_node[rows] = value
@@ -667,25 +664,23 @@ def batched_search(
         e_act = path_acts[:D][edge]
         qv = r_node[e_child] + gamma * (w_node[e_child] / n_node[e_child])
         q_node[e_child] = qv
-        q_child[e_parent, e_act] = qv
+        flat_e = e_parent * width + e_act
+        blk_flat = blk.reshape(-1)
+        blk_flat[flat_e + A] = qv  # the edge's Q (visited columns)
+        blk_flat[flat_e + 2 * A] = 0.0  # no longer unvisited
         n_child[e_parent, e_act] += 1.0
 
-        # Refresh what selection reads for the nodes above the leaves.
+        # Refresh the rest of what selection reads for the nodes above the leaves: every entry of
+        # the exploration term (N changed) and the mean-Q terms.
         nc = n_child[up_rows]
-        qc = q_child[up_rows]
-        visited = nc > 0
-        upd = np.empty((up_rows.size, width))
         n_sel = n_node[up_rows] - 1.0
         pb_c = np.log((n_sel + c_base + 1.0) / c_base) + c_init
-        upd[:, iu] = pb_c[:, None] * (np.sqrt(n_sel)[:, None] / (nc + 1.0)) * prior[up_rows]
-        upd[:, iv] = np.where(visited, qc, 0.0)
-        upd[:, im] = ~visited
-        qsum = _row_sums(upd[:, iv])
+        blk[up_rows, iu] = pb_c[:, None] * (np.sqrt(n_sel)[:, None] / (nc + 1.0)) * prior[up_rows]
+        qsum = _row_sums(blk[up_rows, iv])
         nvis = n_vis[up_rows]
         is_root = up_rows < B
-        upd[:, iq] = np.where(is_root, qsum / np.maximum(nvis, 1.0), qsum)
-        upd[:, idn] = np.where(is_root, 1.0, nvis + 1.0)
-        blk[up_rows] = upd
+        blk[up_rows, iq] = np.where(is_root, qsum / np.maximum(nvis, 1.0), qsum)
+        blk[up_rows, idn] = np.where(is_root, 1.0, nvis + 1.0)
 
         # ---- tree-global min-max over the non-root nodes 1..k of each root.
         qs = q_node[B : (k + 1) * B].reshape(k, B)
@@ -696,7 +691,7 @@ def batched_search(
         dn = np.where(norm, np.maximum(delta, config.min_max_delta), 1.0)[:, None]
 
     nc0 = n_child[rows0]
-    q_values = np.where(nc0 > 0, q_child[rows0], blk[rows0, iq][:, None])
+    q_values = np.where(nc0 > 0, blk[rows0, iv], blk[rows0, iq][:, None])
     return SearchResult(
         visit_counts=nc0.astype(np.int64),
         root_values=w_node[rows0] / n_node[rows0],
