@@ -45,7 +45,7 @@ def main() -> None:
     cfg = EZConfig.preset(args.preset)
     if args.batch_size:
         cfg = cfg.with_overrides(batch_size=args.batch_size)
-    num_actions, shape = probe_env(args.env, cfg)
+    num_actions, _ = probe_env(args.env, cfg)
     torch.manual_seed(0)
     learner = Learner(cfg, EZNetwork(cfg, num_actions), device=args.device)
     codec, stack = frame_codec(cfg)
