@@ -564,14 +564,15 @@ def batched_search(
         mn_a, dn_a = mn, dn
         for j in range(k):
             g = blk[cur]
+            # The node's mean Q: its unvisited children's value, and its children's parent_q.
             mq = (pq + g[:, iq]) / g[:, idn]
             v = g[:, iv] + g[:, im] * mq[:, None]
             v -= mn_a
             v /= dn_a
             np.maximum(v, 0.0, out=v)
             np.minimum(v, 1.0, out=v)
-            v += g[:, iu]
-            act = v.argmax(1)
+            v += g[:, iu]  # prior score + normalised value score, in the reference's order
+            act = v.argmax(1)  # the first maximum: lowest action index on ties
             path_rows[j, bidx] = cur
             path_acts[j, bidx] = act
             nxt = child[cur, act]
