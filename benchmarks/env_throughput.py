@@ -158,12 +158,13 @@ def main() -> None:
     print(
         f"# {args.game}, model {name}, obs {obs.shape}, device {args.device}, torch threads {args.threads}, "
         f"ale threads {args.ale_threads if args.ale_threads is not None else 'default'}, "
-        f"median of {args.repeats} x {args.steps} steps"
+        f"median of {args.repeats} rounds x {args.steps} steps"
     )
     print(
-        "| envs | raw steps/s | encoder img/s | encoder+LAG img/s | wrapped steps/s | floor | wrapped / floor |"
+        "| envs | raw steps/s | encoder img/s | encoder+LAG img/s | wrapped steps/s | wrapped, no LAG | floor "
+        "| wrapped / floor | no LAG / floor |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['envs']} | {r['raw']:,.0f} | {r['encode']:,.0f} | {r['encode+lag']:,.0f} | "
