@@ -256,6 +256,9 @@ CASES = [
     (4, 1, 2, 25, 1, True, 1.0, 1.0),
     # Values spread less than min_max_delta: the denominator floor decides.
     (5, 5, 6, 40, 5, False, 2.0, 0.001),
+    (6, 16, 18, 50, 5, True, 3.0, 1.0),
+    # Peaked priors and large values: deep trees that cross several horizons.
+    (7, 4, 4, 60, 4, False, 10.0, 5.0),
 ]
 
 
