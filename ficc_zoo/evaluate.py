@@ -370,11 +370,13 @@ def run_evaluation(
         raise DataError(
             f"only {n} labelled transitions; record at least a few hundred for a meaningful score"
         )
+    timings = {"open": time.perf_counter() - t0}
     _log(progress, f"{n} labelled transitions from {len(set(trans.episode.tolist()))} episode(s)")
 
     inf = infer_transitions(model, store, trans, cfg.batch_size)
     states, cur, nxt, codes, pre_quant = inf.states, inf.cur, inf.nxt, inf.codes, inf.pre_quant
-    _log(progress, f"encoded {states.shape[0]} observations")
+    timings["encode_and_lag"] = time.perf_counter() - t0 - sum(timings.values())
+    _log(progress, f"encoded {states.shape[0]} observations ({timings['encode_and_lag']:.1f} s)")
 
     ident = read_identifiability(data_dir, getattr(store, "path", None))
     num_actions = _num_actions(store, ident, trans.action)
@@ -407,7 +409,8 @@ def run_evaluation(
         "r_counting": M.ceiling_normalised(counting, chance, ceiling),
         "r_probe": M.ceiling_normalised(probe, chance, ceiling),
     }
-    _log(progress, f"counting accuracy {counting:.3f}, probe {probe:.3f}")
+    timings["recoverability"] = time.perf_counter() - t0 - sum(timings.values())
+    _log(progress, f"counting accuracy {counting:.3f}, probe {probe:.3f} ({timings['recoverability']:.1f} s)")
 
     # 2. codebook health; the adapter is fitted on the train split like the counting table.
     adapter = ActionAdapter(num_actions, k_codes, allow_sharing=num_actions > k_codes)
@@ -430,6 +433,8 @@ def run_evaluation(
     control, pixels = _unroll_metrics(
         model, store, trans, states, (cur, nxt), codes, pre_quant, adapter, starts, horizon, cfg
     )
+    timings["unrolls"] = time.perf_counter() - t0 - sum(timings.values())
+    _log(progress, f"{control['rollouts']} unrolls of {horizon} steps ({timings['unrolls']:.1f} s)")
 
     result = {
         "game": game_name(store, data_dir),
@@ -444,6 +449,7 @@ def run_evaluation(
         "pixels": pixels,
         "settings": asdict(cfg) | {"horizon": horizon},
         "seconds": time.perf_counter() - t0,
+        "timings": timings,
     }
     return EvaluationResult(_clean(result), adapter, trans, codes)
 
