@@ -80,6 +80,9 @@ class FICCConfig:
     lag_input: Literal["concat", "sum"] = "concat"
     #: Normalise z_e with BatchNorm1d(affine=False) before quantisation (released code; not in the paper).
     lag_output_norm: bool = False
+    #: Re-seed codes that fell out of use with random encoder outputs (not in the paper or the released
+    #: code, which use neither EMA nor resets); keeps small CPU runs from collapsing onto few codes.
+    dead_code_reset: bool = False
     #: False gives the LAG-D ablation (Table 4 / 6): z_e goes to D directly, no VQ bottleneck.
     quantize: bool = True
     #: Unroll length T (windows hold T + 1 observations).
@@ -190,8 +193,9 @@ class FICCConfig:
                 "obs": ObsConfig(height=64, width=64, grayscale=True, frame_stack=4, frame_skip=4),
                 "channels": 32,
                 "stem_channels": 16,
-                "decoder_channels": 32,
+                "decoder_channels": 16,
                 "lag_output_norm": True,
+                "dead_code_reset": True,
             }
         elif name == "released":
             # The authors' released pretraining code (see README, "paper vs released code").

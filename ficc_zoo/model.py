@@ -79,18 +79,50 @@ class VectorQuantizer(nn.Module):
     output ``z_e + sg[e - z_e]`` passes gradient to z_e alone.
     """
 
-    def __init__(self, num_codes: int, dim: int):
+    def __init__(self, num_codes: int, dim: int, dead_code_reset: bool = False, usage_decay: float = 0.99):
         super().__init__()
         self.codebook = nn.Embedding(num_codes, dim)
         nn.init.uniform_(self.codebook.weight, -1.0 / num_codes, 1.0 / num_codes)
+        self.dead_code_reset = dead_code_reset
+        self.usage_decay = usage_decay
+        # Running share of assignments per code; only read when dead-code reset is on.
+        self.usage: Tensor
+        self.register_buffer("usage", torch.full((num_codes,), 1.0 / num_codes))
 
     def nearest(self, z_e: Tensor) -> Tensor:
         e = self.codebook.weight
         dist = z_e.pow(2).sum(-1, keepdim=True) - 2 * z_e @ e.t() + e.pow(2).sum(-1)
         return dist.argmin(dim=-1)
 
+    @torch.no_grad()
+    def _reset_dead_codes(self, z_e: Tensor, codes: Tensor) -> None:
+        """Move codes that fell out of use onto random encoder outputs (codebook expiry).
+
+        Without it, codes initialised far from the encoder outputs are never selected and never move,
+        and the codebook collapses onto a handful of codes. Under DDP, usage is summed over ranks and
+        rank 0's choice is broadcast, so every replica keeps the same codebook.
+        """
+        import torch.distributed as dist
+
+        k = self.codebook.num_embeddings
+        counts = torch.bincount(codes, minlength=k).to(self.usage.dtype)
+        distributed = dist.is_available() and dist.is_initialized()
+        if distributed:
+            dist.all_reduce(counts)
+        self.usage.mul_(self.usage_decay).add_(counts / counts.sum().clamp_min(1), alpha=1 - self.usage_decay)
+        dead = self.usage < 0.1 / k
+        if bool(dead.any()):
+            pick = torch.randint(len(z_e), (int(dead.sum()),), device=z_e.device)
+            self.codebook.weight[dead] = z_e[pick].to(self.codebook.weight.dtype)
+            self.usage[dead] = 1.0 / k
+            if distributed:
+                dist.broadcast(self.codebook.weight, 0)
+
     def forward(self, z_e: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         codes = self.nearest(z_e)
+        if self.training and self.dead_code_reset:
+            self._reset_dead_codes(z_e.detach(), codes)
+            codes = self.nearest(z_e)
         e = self.codebook(codes)
         codebook_loss = (e - z_e.detach()).pow(2).sum(-1).mean()
         commitment_loss = (z_e - e.detach()).pow(2).sum(-1).mean()
@@ -154,7 +186,7 @@ class FICCModel(nn.Module):
         )
         self.dynamics = Dynamics(c, config.code_dim, config.dyn_blocks, m)
         self.lag = LatentActionGenerator(config)
-        self.vq = VectorQuantizer(config.num_codes, config.code_dim)
+        self.vq = VectorQuantizer(config.num_codes, config.code_dim, dead_code_reset=config.dead_code_reset)
         size = config.obs.height
         self.obs_decoder = (
             Decoder(c, frame_ch, config.decoder_channels, s, size, m) if config.obs_weight > 0 else None
