@@ -325,31 +325,30 @@ class _StatePool:
             self.merged_np.append(_numpy_view(self.merged[-1]))
         self.put(0, root)
 
-    def _slot(self, i: int, k: int) -> tuple[Any, np.ndarray | None]:
-        pool, pool_np = self.pools[i], self.pools_np[i]
-        if self.dim:
-            return pool[:, k], (pool_np[:, k] if pool_np is not None else None)
-        return pool[k], (pool_np[k] if pool_np is not None else None)
+    def _slot(self, i: int, k: int) -> Any:
+        pool_np = self.pools_np[i]
+        pool: Any = pool_np if pool_np is not None else self.pools[i]
+        return pool[:, k] if self.dim else pool[k]
 
     def put(self, k: int, batch: Any) -> None:
         members = list(batch) if self.is_tuple else [batch]
         if len(members) != len(self.pools):
             raise DataError(f"recurrent {self.name} has {len(members)} parts, the roots' {len(self.pools)}")
         for i, m in enumerate(members):
-            slot, slot_np = self._slot(i, k)
-            src = _numpy_view(m) if slot_np is not None else None
-            if slot_np is not None and src is not None:
-                np.copyto(slot_np, src)
+            slot = self._slot(i, k)
+            if isinstance(slot, np.ndarray):
+                src = _numpy_view(m)
+                np.copyto(slot, src if src is not None else m.detach().cpu().numpy())
             else:
-                slot.copy_(m.detach()) if _is_torch(slot) else np.copyto(slot, np.asarray(m))
+                slot.copy_(m.detach() if _is_torch(m) else _index_like(np.asarray(m), slot))
 
     def zero(self, k: int, mask: np.ndarray) -> None:
         """Zero the states of slot ``k`` where ``mask`` holds (the LSTM reset at a horizon)."""
         rows = np.flatnonzero(mask)
         for i in range(len(self.pools)):
-            slot, slot_np = self._slot(i, k)
-            if slot_np is not None:
-                slot_np[(slice(None),) * self.dim + (rows,)] = 0
+            slot = self._slot(i, k)
+            if isinstance(slot, np.ndarray):
+                slot[(slice(None),) * self.dim + (rows,)] = 0
             else:
                 slot.index_fill_(self.dim, _index_like(rows, slot), 0)
 
