@@ -107,6 +107,7 @@ def test_atari_from_a_ficc_model_fills_the_adapter(tmp_path: Path) -> None:
         eval_interval=0,
         checkpoint_interval=0,
         log_interval=5,
+        learner_steps=20,
     )
     run = tmp_path / "run"
     res = finetune(
