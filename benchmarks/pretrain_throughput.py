@@ -3,7 +3,7 @@
 A sample is one window (unroll_steps + frame_stack frames); a step is what ``ficc pretrain`` does per
 batch: augmentation, forward, backward, gradient clipping and the SGD update (through the Trainer's own
 ``train_step``). The peak is a plain conv3x3 64->64 at 24x24, batch 256, forward + backward, with the
-same threads and memory format, measured right after, so the ratio is robust to a noisy machine.
+same threads and memory format, measured between the steps, so the ratio is robust to a noisy machine.
 
     python benchmarks/pretrain_throughput.py --preset paper --batch 32
     python benchmarks/pretrain_throughput.py --preset released --batch 32 --steps 4
@@ -21,22 +21,25 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 
-def conv_peak(threads: int, channels_last: bool, repeats: int = 5) -> float:
-    """GFLOP/s of conv3x3 64->64, 24x24, batch 256, forward + backward (input and weight grads)."""
-    torch.set_num_threads(threads)
-    conv = torch.nn.Conv2d(64, 64, 3, padding=1, bias=False)
-    x = torch.randn(256, 64, 24, 24, requires_grad=True)
-    if channels_last:
-        conv = conv.to(memory_format=torch.channels_last)
-        x = x.detach().to(memory_format=torch.channels_last).requires_grad_(True)
+class ConvPeak:
+    """conv3x3 64->64, 24x24, batch 256, forward + backward (input and weight grads)."""
+
     flops = 3 * 2 * 256 * 64 * 64 * 9 * 24 * 24
-    times = []
-    for i in range(repeats + 1):
+
+    def __init__(self, channels_last: bool):
+        self.conv = torch.nn.Conv2d(64, 64, 3, padding=1, bias=False)
+        x = torch.randn(256, 64, 24, 24)
+        if channels_last:
+            self.conv = self.conv.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+            x = x.to(memory_format=torch.channels_last)
+        self.x = x.requires_grad_(True)
+        self.run()  # warm-up: oneDNN picks and caches its kernels
+
+    def run(self) -> float:
+        """Seconds of one forward + backward."""
         t = time.perf_counter()
-        conv(x).sum().backward()
-        if i:
-            times.append(time.perf_counter() - t)
-    return flops / statistics.median(times) / 1e9
+        self.conv(self.x).sum().backward()
+        return time.perf_counter() - t
 
 
 def main() -> None:
@@ -86,16 +89,20 @@ def main() -> None:
         learner.train_step(0, frames)
     flops_per_sample = counter.get_total_flops() / args.batch
 
-    times = []
+    # Step and peak alternate, so a machine whose load changes slows both alike (medians of each).
+    peak = ConvPeak(args.channels_last == "on") if args.device == "cpu" else None
+    times, peak_times = [], []
     for step in range(1, args.steps + 1):
         t = time.perf_counter()
         learner.train_step(step, frames)
         if args.device.startswith("cuda"):
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t)
+        if peak is not None:
+            peak_times.append(min(peak.run() for _ in range(2)))
     step_s = statistics.median(times)
     achieved = flops_per_sample * args.batch / step_s / 1e9
-    peak = conv_peak(threads, args.channels_last == "on") if args.device == "cpu" else float("nan")
+    peak_gflops = ConvPeak.flops / statistics.median(peak_times) / 1e9 if peak_times else float("nan")
     print(
         "| preset | batch | threads | channels_last | malloc tuning | amp | s/step | samples/s "
         "| GFLOP/sample | GFLOP/s | conv peak GFLOP/s | ratio |"
@@ -104,7 +111,7 @@ def main() -> None:
     print(
         f"| {args.preset} | {args.batch} | {threads} | {args.channels_last} | {not args.no_malloc_tuning} | "
         f"{args.amp} | {step_s:.3f} | {args.batch / step_s:.2f} | {flops_per_sample / 1e9:.2f} | "
-        f"{achieved:.1f} | {peak:.1f} | {achieved / peak:.2f} |"
+        f"{achieved:.1f} | {peak_gflops:.1f} | {achieved / peak_gflops:.2f} |"
     )
 
 

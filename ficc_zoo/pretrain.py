@@ -317,6 +317,11 @@ def tune_glibc_malloc() -> bool:
     return bool(libc.mallopt(m_mmap_max, 0)) and bool(libc.mallopt(m_trim_threshold, 2**31 - 1))
 
 
+def _ignore_sigint(worker_id: int) -> None:
+    """Ctrl-C reaches the whole process group; workers leave it to the trainer, which saves first."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _derived_seed(*parts: int) -> int:
     return int(np.random.SeedSequence([int(p) & 0xFFFFFFFF for p in parts]).generate_state(1)[0])
 
@@ -603,13 +608,15 @@ class Trainer:
     def _check_run_dir(self, resume: bool) -> Path | None:
         run_file = self.run_dir / RUN_NAME
         if not resume:
+            # Rank 0 alone checks and claims the directory; the others would see its run.json.
+            if not self.dist.is_main:
+                return None
             if run_file.exists() or _checkpoint_dirs(self.run_dir):
                 raise ConfigError(
                     f"{self.run_dir} already holds a pretraining run; pass --resume to continue it or choose "
                     "another --out"
                 )
-            if self.dist.is_main:
-                atomic_write_json(run_file, {**self.run_info, "sources": self.sources})
+            atomic_write_json(run_file, {**self.run_info, "sources": self.sources})
             return None
         if not run_file.is_file():
             raise ConfigError(
@@ -679,6 +686,7 @@ class Trainer:
             pin_memory=self.device.type == "cuda",
             persistent_workers=False,
             prefetch_factor=4 if workers > 0 else None,
+            worker_init_fn=_ignore_sigint if workers > 0 else None,
         )
         for batch in loader:
             frames = torch.as_tensor(batch)

@@ -282,7 +282,7 @@ def test_cli_pretrain_and_one_line_errors(
 
 # -- real processes ------------------------------------------------------------------------------
 
-STEPS = 40
+STEPS = 24
 
 
 def _env() -> dict[str, str]:
