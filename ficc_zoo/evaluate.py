@@ -606,7 +606,7 @@ def find_checkpoint(path: Path) -> Path | None:
 
 
 def resolve_model(spec: str | Path, device: str = "cpu") -> ResolvedModel:
-    """Load MODEL given as a checkpoint directory, a run directory, or a zoo name (``ficc_zoo.load``)."""
+    """Load MODEL given as a checkpoint directory, a run directory, or a zoo name (:func:`ficc_zoo.load`)."""
     from .model import FICCModel
 
     path = Path(spec)
@@ -621,14 +621,14 @@ def resolve_model(spec: str | Path, device: str = "cpu") -> ResolvedModel:
             path if ckpt != path else (path.parent if (path.parent / "metrics.jsonl").is_file() else None)
         )
         return ResolvedModel(FICCModel.from_pretrained(ckpt, device=device), ckpt, run_dir)
-    import ficc_zoo
-
-    loader = getattr(ficc_zoo, "load", None)
-    if loader is None or path.exists():
+    if path.exists():
         raise CheckpointError(
             f"{spec} is not a checkpoint directory; pass a directory written by `ficc pretrain`"
         )
-    return ResolvedModel(loader(str(spec), device=device), None, None)
+    from .registry import load
+
+    # A zoo model's files are pinned by sha256, so its metrics.json is never rewritten (checkpoint_dir None).
+    return ResolvedModel(load(str(spec), device=device), None, None)
 
 
 def merge_metrics(checkpoint_dir: Path, results: Sequence[dict[str, Any]]) -> Path:
