@@ -252,7 +252,12 @@ def _series(records: list[dict[str, Any]]) -> dict[str, dict[str, list[tuple[flo
             panels.setdefault(panel, {}).setdefault(line or panel, []).append(
                 (float(rec["step"]), float(value))
             )
-    return panels
+    # A term that is zero throughout (a disabled loss) is an empty panel, not a curve.
+    return {
+        name: lines
+        for name, lines in panels.items()
+        if any(v != 0.0 for pts in lines.values() for _, v in pts)
+    }
 
 
 def training_curves_figure(records: list[dict[str, Any]]) -> Figure:
