@@ -21,7 +21,8 @@ from ficc_zoo.evaluate import (
     labelled_transitions,
     stacked_observations,
 )
-from ficc_zoo.synthetic import SpriteGame
+from ficc_zoo.model import LatentAction
+from ficc_zoo.synthetic import MOVES, SpriteGame
 
 EPISODES, LENGTH = 3, 90
 GROUPS = [[[0], [1, 2], [3], [4]], [[0], [1], [2], [3], [4]]]
@@ -103,6 +104,56 @@ def test_evaluate_reports_every_section(results: dict) -> None:
     assert all(v > 0 for v in pix["changed_fraction"])
     assert all(math.isfinite(v) for v in pix["psnr_copy"])
     json.dumps(results, allow_nan=False)  # strict JSON: NaN was turned into null
+
+
+class OracleModel(FICCModel):
+    """A perfect inverse model of the sprite game: the code is the true action, read off the agent's move.
+
+    The state carries the agent's position (from the 255-valued pixels of the last frame); the rest of
+    the model (dynamics, decoders) is the random tiny one.
+    """
+
+    constant = False
+
+    def encode(self, obs: torch.Tensor) -> torch.Tensor:
+        state = super().encode(obs).clone()
+        ys, xs = torch.meshgrid(torch.arange(64.0), torch.arange(64.0), indexing="ij")
+        mask = (obs[:, -1] == 255).float()
+        n = mask.sum((1, 2)).clamp_min(1)
+        state[:, 0, 0, 0] = (mask * ys).sum((1, 2)) / n
+        state[:, 0, 0, 1] = (mask * xs).sum((1, 2)) / n
+        return state
+
+    def infer_latent_action(self, state: torch.Tensor, next_state: torch.Tensor) -> LatentAction:
+        move = ((next_state[:, 0, 0, :2] - state[:, 0, 0, :2]) / SpriteGame().step).round().long()
+        table = torch.tensor(MOVES)
+        code = (move[:, None, :] == table[None]).all(-1).float().argmax(1)
+        if self.constant:
+            code = torch.zeros_like(code)
+        emb = self.embedding(code)
+        return LatentAction(code=code, embedding=emb, pre_quant=emb)
+
+
+def test_perfect_and_constant_inverse_models_score_known_values(recording: Path) -> None:
+    torch.manual_seed(0)
+    oracle = OracleModel(FICCConfig.preset("tiny")).eval()
+    cfg = EvalConfig(rollouts=10)
+    r = evaluate(oracle, recording, cfg)
+    rec, cb = r["recoverability"], r["codebook"]
+    # Codes line up with the labels transition by transition: everything is recovered.
+    assert rec["counting_accuracy"] == 1.0 and rec["nmi"] == pytest.approx(1.0)
+    assert rec["linear_probe"] == 1.0
+    assert cb["h_code_given_action"] == pytest.approx(0.0, abs=1e-9) and cb["adapter_purity"] == 1.0
+    assert cb["mapping"] == {str(a): a for a in range(5)} and cb["active_codes"] == 5
+    assert rec["r_counting"] == pytest.approx((1.0 - rec["chance"]) / (rec["ceiling"] - rec["chance"]))
+    # The adapter maps each action to its own code, so adapter and inferred unrolls coincide.
+    assert r["controllability"]["adapter"] == pytest.approx(r["controllability"]["inferred"])
+
+    oracle.constant = True
+    r = evaluate(oracle, recording, cfg)
+    rec, cb = r["recoverability"], r["codebook"]
+    assert rec["nmi"] == 0.0 and cb["perplexity"] == pytest.approx(1.0) and cb["collapsed"]
+    assert rec["counting_accuracy"] == pytest.approx(rec["chance"], abs=0.1)
 
 
 def test_cli_evaluate_writes_json_metrics_and_card(
