@@ -424,7 +424,9 @@ def run_evaluation(
         "h_code_given_action": M.conditional_entropy(c_te, a_te),
         "h_code": math.log(ppl),
         "adapter_purity": M.adapter_purity(c_te, a_te, mapping),
-        "collapsed": M.is_collapsed(ppl),
+        # LAG-D (quantize=False) never trains its codebook: nearest codes say nothing about collapse.
+        "quantized": mcfg.quantize,
+        "collapsed": mcfg.quantize and M.is_collapsed(ppl),
         "mapping": {str(a): int(k) for a, k in mapping.items()},
     }
 
