@@ -14,7 +14,8 @@ presets (model + recipe):
   released  the authors' released code: 84x84 gray, SimSiam consistency, multi-scale difference decoder,
             LAG sum + BN, 1k-step stages (warm-up 1e-5 -> 0.02 over 4, decay to 2e-4 over 46), wd 0.01,
             batch 128, per-module clipping
-  tiny      a CPU preset (not from the paper): 64x64 gray x4, 32 channels, batch 64, 3000 steps
+  tiny      a CPU preset (not from the paper): 64x64 gray x4, 32 channels, multi-scale difference loss,
+            Adam 2e-3 cosine -> 2e-4, batch 64, 3000 steps
 
 --set takes model fields (num_codes=16, obs.height=84, quantize=false) and recipe fields prefixed
 with train. (train.lr=0.01, train.checkpoint_every=500, train.augment.pad=0, train.threads=2).

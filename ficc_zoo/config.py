@@ -58,8 +58,9 @@ class FICCConfig:
     - ``paper``: Table 8 + Appendix D of the paper (96x96 RGB x4, state 64x6x6, EfficientZero R and D
       with one residual block each, LAG of D.1 with VQ over 20 codes of dimension 5, unroll 5).
     - ``large``: EZ-L of section 5.3, three residual blocks in R and D, otherwise ``paper``.
-    - ``tiny``: a CPU preset, *not* from the paper: 64x64 grayscale x4, 32 channels, state 32x4x4. It
-      pretrains in minutes on two cores and is what the bundled per-game models use.
+    - ``tiny``: a CPU preset, *not* from the paper: 64x64 grayscale x4, 32 channels, state 32x4x4,
+      16-wide decoders, the released code's multi-scale difference loss, observation weight 0.1 and
+      dead-code reset. It pretrains in minutes on two cores and is what the bundled models use.
     """
 
     obs: ObsConfig = field(default_factory=ObsConfig)
@@ -196,6 +197,11 @@ class FICCConfig:
                 "decoder_channels": 16,
                 "lag_output_norm": True,
                 "dead_code_reset": True,
+                # Sparse changes (a paddle, a ball) give the signed MSE almost no gradient in a short
+                # run; the released code's brightened / darkened BCE does, and a lighter observation
+                # term keeps the pixel sum from drowning the other terms under gradient clipping.
+                "diff_decoder": "multiscale",
+                "obs_weight": 0.1,
             }
         elif name == "released":
             # The authors' released pretraining code (see README, "paper vs released code").

@@ -71,6 +71,9 @@ class PretrainConfig:
     #: ``cosine``: lr -> final_lr over ``steps`` (Table 8). ``released``: the authors' code, 1k-step stages
     #: with a geometric warm-up from ``warmup_start_lr`` and a geometric decay, momentum reset every stage.
     schedule: Literal["cosine", "released"] = "cosine"
+    #: ``sgd`` (Table 8 and the released code) or ``adam`` (the ``tiny`` CPU recipe: a few thousand steps
+    #: with sum-over-pixel losses of very different scales, where per-parameter step sizes learn faster).
+    optimizer: Literal["sgd", "adam"] = "sgd"
     lr: float = 0.02
     final_lr: float = 2e-4
     momentum: float = 0.9
@@ -126,6 +129,8 @@ class PretrainConfig:
         for name in ("lr", "final_lr", "warmup_start_lr"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"train.{name}={getattr(self, name)} must be > 0")
+        if self.optimizer not in ("sgd", "adam"):
+            raise ConfigError(f"train.optimizer={self.optimizer!r}; use 'sgd' or 'adam'")
         if self.schedule not in ("cosine", "released"):
             raise ConfigError(f"train.schedule={self.schedule!r}; use 'cosine' or 'released'")
         if not 0 <= self.warmup_stages < self.total_stages:
@@ -152,7 +157,16 @@ class PretrainConfig:
                 "clip_per_module": True,
             }
         elif name == "tiny":
-            base = {"steps": 3000, "batch_size": 64, "checkpoint_every": 500, "val_batches": 2}
+            base = {
+                "steps": 3000,
+                "batch_size": 64,
+                "checkpoint_every": 500,
+                "val_batches": 2,
+                "optimizer": "adam",
+                "lr": 2e-3,
+                "final_lr": 2e-4,
+                "weight_decay": 0.0,
+            }
         else:
             raise ConfigError(f"unknown preset {name!r}; choose one of paper, large, tiny, released")
         base.update(overrides)
@@ -370,9 +384,10 @@ def _save_trainer_state(
     tensors: dict[str, Tensor] = {}
     for group in optimizer.param_groups:
         for p in group["params"]:
-            buf = optimizer.state.get(p, {}).get("momentum_buffer")
-            if buf is not None:
-                tensors[f"momentum/{names[id(p)]}"] = buf.detach().to("cpu").contiguous()
+            # SGD keeps momentum_buffer; Adam keeps step, exp_avg and exp_avg_sq.
+            for key, value in optimizer.state.get(p, {}).items():
+                if isinstance(value, Tensor):
+                    tensors[f"optim/{key}/{names[id(p)]}"] = value.detach().to("cpu").contiguous()
     tensors["rng/torch"] = torch.get_rng_state()
     if torch.cuda.is_available() and torch.cuda.is_initialized():
         tensors["rng/cuda"] = torch.cuda.get_rng_state()
@@ -450,12 +465,19 @@ class Learner:
         for name, p in self.model.named_parameters():
             if name in frozen:
                 p.requires_grad_(False)
-        self.optimizer = torch.optim.SGD(
-            [p for p in self.model.parameters() if p.requires_grad],
-            lr=learning_rate(config, 0),
-            momentum=config.momentum,
-            weight_decay=config.weight_decay,
-        )
+        trainable = [p for p in self.model.parameters() if p.requires_grad]
+        self.optimizer: torch.optim.Optimizer
+        if config.optimizer == "adam":
+            self.optimizer = torch.optim.Adam(
+                trainable, lr=learning_rate(config, 0), weight_decay=config.weight_decay
+            )
+        else:
+            self.optimizer = torch.optim.SGD(
+                trainable,
+                lr=learning_rate(config, 0),
+                momentum=config.momentum,
+                weight_decay=config.weight_decay,
+            )
         objective: nn.Module = _Objective(self.model)
         if self.dist.enabled:
             from torch.nn.parallel import DistributedDataParallel as DDP
@@ -661,9 +683,14 @@ class Trainer:
             ) from None
         params = dict(self.model.named_parameters())
         for key, tensor in tensors.items():
-            if key.startswith("momentum/"):
-                p = params[key.removeprefix("momentum/")]
-                self.optimizer.state[p]["momentum_buffer"] = tensor.to(device=p.device, dtype=p.dtype)
+            if key.startswith("optim/"):
+                _, slot, name = key.split("/", 2)
+                p = params[name]
+                # Adam's step counter stays a float32 scalar; moment buffers follow the parameter.
+                dtype = tensor.dtype if slot == "step" else p.dtype
+                self.optimizer.state[p][slot] = tensor.to(
+                    device=p.device if slot != "step" else "cpu", dtype=dtype
+                )
         torch.set_rng_state(tensors["rng/torch"])
         if "rng/cuda" in tensors and self.device.type == "cuda":
             torch.cuda.set_rng_state(tensors["rng/cuda"])
