@@ -35,11 +35,11 @@ class ConvPeak:
         self.x = x.requires_grad_(True)
         self.run()  # warm-up: oneDNN picks and caches its kernels
 
-    def run(self) -> float:
-        """Seconds of one forward + backward."""
-        t = time.perf_counter()
+    def run(self) -> tuple[float, float]:
+        """(wall, process CPU) seconds of one forward + backward."""
+        t, c = time.perf_counter(), time.process_time()
         self.conv(self.x).sum().backward()
-        return time.perf_counter() - t
+        return time.perf_counter() - t, time.process_time() - c
 
 
 def main() -> None:
@@ -91,27 +91,36 @@ def main() -> None:
 
     # Step and peak alternate, so a machine whose load changes slows both alike (medians of each).
     peak = ConvPeak(args.channels_last == "on") if args.device == "cpu" else None
-    times, peak_times = [], []
+    times, cpu_times, peak_times, peak_cpu = [], [], [], []
     for step in range(1, args.steps + 1):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         learner.train_step(step, frames)
         if args.device.startswith("cuda"):
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t)
+        cpu_times.append(time.process_time() - c)
         if peak is not None:
-            peak_times.append(min(peak.run() for _ in range(2)))
+            wall, cpu = min(peak.run() for _ in range(2))
+            peak_times.append(wall)
+            peak_cpu.append(cpu)
     step_s = statistics.median(times)
     achieved = flops_per_sample * args.batch / step_s / 1e9
     peak_gflops = ConvPeak.flops / statistics.median(peak_times) / 1e9 if peak_times else float("nan")
+    # CPU-time rates: what the process gets done per core-second it was given. On a machine shared
+    # with other jobs they estimate the unloaded speed (exactly so with one thread).
+    cpu_step = statistics.median(cpu_times) / threads
+    cpu_peak = ConvPeak.flops / (statistics.median(peak_cpu) / threads) / 1e9 if peak_cpu else float("nan")
+    cpu_achieved = flops_per_sample * args.batch / cpu_step / 1e9
     print(
         "| preset | batch | threads | channels_last | malloc tuning | amp | s/step | samples/s "
-        "| GFLOP/sample | GFLOP/s | conv peak GFLOP/s | ratio |"
+        "| GFLOP/sample | GFLOP/s | conv peak GFLOP/s | ratio | CPU-time: samples/s | GFLOP/s | peak | ratio |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     print(
         f"| {args.preset} | {args.batch} | {threads} | {args.channels_last} | {not args.no_malloc_tuning} | "
         f"{args.amp} | {step_s:.3f} | {args.batch / step_s:.2f} | {flops_per_sample / 1e9:.2f} | "
-        f"{achieved:.1f} | {peak_gflops:.1f} | {achieved / peak_gflops:.2f} |"
+        f"{achieved:.1f} | {peak_gflops:.1f} | {achieved / peak_gflops:.2f} | {args.batch / cpu_step:.2f} | "
+        f"{cpu_achieved:.1f} | {cpu_peak:.1f} | {cpu_achieved / cpu_peak:.2f} |"
     )
 
 
