@@ -181,7 +181,8 @@ def test_training_writes_checkpoints_best_final_and_logs(recording: Path, tmp_pa
     kept = sorted(p.name for p in (run / "checkpoints").iterdir())
     assert kept == ["step-00000006", "step-00000008"]  # keep_last=2 of 2, 4, 6, 8
     state = load_file(str(run / "checkpoints" / "step-00000008" / "trainer_state.safetensors"))
-    assert any(k.startswith("momentum/representation.") for k in state) and "rng/torch" in state
+    # The tiny recipe uses Adam: its moments are saved per parameter (SGD would save momentum_buffer).
+    assert any(k.startswith("optim/exp_avg/representation.") for k in state) and "rng/torch" in state
     meta = json.loads((run / "checkpoints" / "step-00000008" / "trainer_state.json").read_text())
     assert meta["step"] == 8 and meta["best_val"] == result.best_val
 
@@ -190,7 +191,9 @@ def test_training_writes_checkpoints_best_final_and_logs(recording: Path, tmp_pa
     train = train_records(run)
     assert [r["step"] for r in train] == list(range(1, 9))
     assert all(math.isfinite(r["train/total"]) and 1 <= r["train/perplexity"] <= 20 for r in train)
-    assert train[0]["lr"] == pytest.approx(0.02) and train[-1]["lr"] == pytest.approx(2e-4)
+    assert train[0]["lr"] == pytest.approx(train_cfg.lr) and train[-1]["lr"] == pytest.approx(
+        train_cfg.final_lr
+    )
     val = [r for r in records if "val/total" in r]
     assert [r["step"] for r in val] == [2, 4, 6, 8]
     assert result.best_val == min(r["val/total"] for r in val)
@@ -224,7 +227,9 @@ def test_resume_refuses_changed_config_and_foreign_dirs(recording: Path, tmp_pat
     with pytest.raises(ConfigError, match="already holds a pretraining run"):
         Trainer(model_cfg, train_cfg, [store], tmp_path / "run")
     other = PretrainConfig.from_dict({**train_cfg.to_dict(), "lr": 0.05})
-    with pytest.raises(ConfigError, match=r"training recipe differs .*lr: saved 0\.02, now 0\.05"):
+    with pytest.raises(
+        ConfigError, match=rf"training recipe differs .*lr: saved {train_cfg.lr!r}, now 0\.05"
+    ):
         Trainer(model_cfg, other, [store], tmp_path / "run", resume=True)
     with pytest.raises(ConfigError, match="model config differs"):
         Trainer(model_cfg.with_overrides(num_codes=8), train_cfg, [store], tmp_path / "run", resume=True)
