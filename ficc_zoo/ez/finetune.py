@@ -150,6 +150,11 @@ def build_config(
     if ficc_config is not None:
         from .config import network_from_ficc
 
+        if cfg.is_vector:
+            raise ConfigError(
+                "a FICC model needs an image preset (tiny, atari50k, atari100k), not the vector one"
+            )
+
         cfg = cfg.with_overrides(**network_from_ficc(ficc_config), lr_schedule="constant")
     if env_steps is not None:
         if env_steps < 2:
