@@ -12,7 +12,8 @@ os.environ.setdefault("TQDM_DISABLE", "1")
 import pytest
 import torch
 
-torch.set_num_threads(min(2, os.cpu_count() or 1))
+# FICC_TEST_THREADS=1 helps on a loaded machine: an OpenMP team of two stalls at every barrier there.
+torch.set_num_threads(int(os.environ.get("FICC_TEST_THREADS", min(2, os.cpu_count() or 1))))
 
 
 @pytest.fixture(autouse=True)
