@@ -403,14 +403,16 @@ def make_env(
     Returns a :class:`~ficc_zoo.wrappers.FICCWrapper` for ``num_envs == 1`` (and env instances), else a
     :class:`~ficc_zoo.wrappers.FICCVectorWrapper`.
     """
-    from .wrappers import FICCVectorWrapper, FICCWrapper, resolve_model
+    from .wrappers import FICCVectorWrapper, FICCWrapper, resolve_model, saved_adapter
 
     if num_envs < 1:
         raise EnvError(f"num_envs={num_envs} must be >= 1")
-    net, saved_adapter = resolve_model(model, device)
+    net, saved = resolve_model(model, device)
+    if adapter is None and saved is not None:
+        adapter = saved_adapter(saved, model)
     obs = net.config.obs
     options: dict[str, Any] = {
-        "adapter": adapter if adapter is not None else saved_adapter,
+        "adapter": adapter,
         "adapter_every": adapter_every,
         "latent_actions": latent_actions,
         "include_pixels": include_pixels,

@@ -66,6 +66,19 @@ def resolve_model(
     return registry.load(os.fspath(model), device=dev), registry.load_adapter(os.fspath(model))
 
 
+def saved_adapter(data: dict[str, Any], model: Any) -> ActionAdapter:
+    """A checkpoint's own adapter.json content as an adapter; a damaged file is named in the error."""
+    from .checkpoint import ADAPTER_NAME
+    from .errors import CheckpointError
+
+    try:
+        return ActionAdapter.from_dict(data)
+    except CheckpointError as e:
+        raise CheckpointError(
+            f"{ADAPTER_NAME} of {model}: {e}; delete that file to fit a new adapter"
+        ) from None
+
+
 def _resolve_adapter(adapter: Any, num_actions: int, num_codes: int, allow_sharing: bool) -> ActionAdapter:
     if isinstance(adapter, ActionAdapter):
         result = adapter

@@ -285,7 +285,7 @@ def _validate_frames(arr: np.ndarray, path: Path) -> np.ndarray:
             f"{path} has {arr.shape[-1]} channels (shape {tuple(arr.shape)}); expected 1 (gray) or 3 (RGB)"
         )
     if arr.shape[0] == 0:
-        raise DataError(f"{path} has zero frames; nothing to ingest")
+        raise DataError(f"{path} has zero frames; nothing to ingest, give an array with at least one frame")
     if arr.dtype == np.uint8:
         return arr
     if np.issubdtype(arr.dtype, np.floating):

@@ -13,6 +13,7 @@ preprocessing, so ingesting the same footage with the same settings again reuses
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import hashlib
 import json
@@ -413,7 +414,9 @@ def ingest(
                 if max_frames is not None and writer.total >= max_frames:
                     break
             if writer.total == 0:
-                raise DataError(f"{src_path} has zero frames; nothing to ingest")
+                raise DataError(
+                    f"{src_path} has zero frames; nothing to ingest, point at footage with at least one frame"
+                )
             body = writer.finish()
             meta = {
                 "format": STORE_FORMAT,
@@ -488,12 +491,21 @@ def open_dataset(
     )
     key = store_key(source_fingerprint(src), obs, options.get("crop"), opts, options.get("max_frames"))
     name = f"{src.kind}-{key[:16]}"
+    made: Path | None = None
     if cache_dir is not None:
         target = Path(cache_dir).expanduser() / name
     else:
         beside = (p if p.is_dir() else p.parent) / CACHE_DIRNAME
+        made = None if beside.exists() else beside
         target = beside / name if _writable(beside) else _user_cache() / name
-    return ingest(p, target, obs, **options)
+    try:
+        return ingest(p, target, obs, **options)
+    except BaseException:
+        # A failed first ingest leaves no empty cache folder beside the user's footage.
+        if made is not None:
+            with contextlib.suppress(OSError):
+                made.rmdir()
+        raise
 
 
 def _writable(directory: Path) -> bool:
