@@ -18,7 +18,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "pretrained parts train at lr 0.05 (0.2 elsewhere). Writes RUN_DIR/results.json and RUN_DIR/agent/."
         ),
     )
-    p.add_argument("env_id", metavar="ENV_ID", help="e.g. BreakoutNoFrameskip-v4, or CartPole-v1 with --preset cartpole")
+    p.add_argument(
+        "env_id", metavar="ENV_ID", help="e.g. BreakoutNoFrameskip-v4, or CartPole-v1 with --preset cartpole"
+    )
     p.add_argument(
         "--model",
         default=None,
@@ -26,7 +28,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory (created)")
     p.add_argument("--preset", default="atari50k", choices=["atari50k", "atari100k", "tiny", "cartpole"])
-    p.add_argument("--env-steps", type=positive_int, default=None, help="env step budget (rescales learner steps)")
+    p.add_argument(
+        "--env-steps", type=positive_int, default=None, help="env step budget (rescales learner steps)"
+    )
     p.add_argument("--device", type=device, default="cpu")
     p.add_argument("--resume", action="store_true", help="continue RUN_DIR from its last checkpoint")
     p.add_argument("--seed", type=nonneg_int, default=0)

@@ -28,14 +28,20 @@ def _episode(writer: EpisodeWriter, length: int, terminated: bool = True, start:
     for t in range(start, start + length):
         last = t == start + length - 1
         policy = np.array([0.25, 0.75], dtype=np.float32)
-        blocks += writer.step(t % 2, float(t), 10.0 + t, policy, _stack(t + 1), terminated and last, not terminated and last)
+        blocks += writer.step(
+            t % 2, float(t), 10.0 + t, policy, _stack(t + 1), terminated and last, not terminated and last
+        )
     return blocks
 
 
 def test_blocks_are_padded_with_the_next_block_start() -> None:
     writer = EpisodeWriter(CODEC, STACK, block_size=4, pad=3)
     blocks = _episode(writer, 10)
-    assert [(b.sample_len, b.num_steps, b.terminal) for b in blocks] == [(4, 7, False), (4, 6, True), (2, 2, True)]
+    assert [(b.sample_len, b.num_steps, b.terminal) for b in blocks] == [
+        (4, 7, False),
+        (4, 6, True),
+        (2, 2, True),
+    ]
     buf = ReplayBuffer(CODEC, STACK, capacity=100, alpha=0.6)
     for b in blocks:
         buf.push(b)

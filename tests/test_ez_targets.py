@@ -37,14 +37,19 @@ def _block(n: int, terminal: bool, sample_len: int | None = None) -> GameBlock:
 def _sample(block_idx: list[int], pos: list[int], ids: list[int] | None = None) -> Sample:
     n = len(pos)
     return Sample(
-        np.array(block_idx), np.array(pos), np.array(ids if ids is not None else [0] * n), np.ones(n, np.float32)
+        np.array(block_idx),
+        np.array(pos),
+        np.array(ids if ids is not None else [0] * n),
+        np.ones(n, np.float32),
     )
 
 
 def test_value_targets_respect_the_episode_end() -> None:
     cfg = _cfg()
     block = _block(4, terminal=True)  # obs 0..4, o_4 terminal, rewards 1,2,3,4
-    plan = plan_targets([block], _sample([0], [1]), cfg, next_id=4, num_actions=2, rng=np.random.default_rng(0))
+    plan = plan_targets(
+        [block], _sample([0], [1]), cfg, next_id=4, num_actions=2, rng=np.random.default_rng(0)
+    )
     # positions 1,2,3,4: masks (obs exists while <= 4) and policies (while < 4)
     assert plan.mask[0].tolist() == [1, 1, 1, 1]
     assert plan.policy_mask[0].tolist() == [1, 1, 1, 0]
@@ -62,7 +67,9 @@ def test_value_targets_respect_the_episode_end() -> None:
 def test_past_the_data_everything_is_masked_and_truncation_bootstraps() -> None:
     cfg = _cfg()
     block = _block(3, terminal=False)  # time limit: o_3 exists and is not terminal
-    plan = plan_targets([block], _sample([0], [2]), cfg, next_id=3, num_actions=2, rng=np.random.default_rng(0))
+    plan = plan_targets(
+        [block], _sample([0], [2]), cfg, next_id=3, num_actions=2, rng=np.random.default_rng(0)
+    )
     assert plan.mask[0].tolist() == [1, 1, 0, 0]
     assert plan.policy_mask[0].tolist() == [1, 0, 0, 0]
     assert plan.obs_positions[0].tolist() == [2, 3, 3, 3]
@@ -75,7 +82,9 @@ def test_past_the_data_everything_is_masked_and_truncation_bootstraps() -> None:
 def test_padding_lets_targets_cross_a_block_cut() -> None:
     cfg = _cfg()
     block = _block(6, terminal=False, sample_len=3)  # 3 sampleable steps + 3 padding steps
-    plan = plan_targets([block], _sample([0], [2]), cfg, next_id=3, num_actions=2, rng=np.random.default_rng(0))
+    plan = plan_targets(
+        [block], _sample([0], [2]), cfg, next_id=3, num_actions=2, rng=np.random.default_rng(0)
+    )
     assert plan.mask[0].tolist() == [1, 1, 1, 1]
     assert plan.bootstrap_positions[0].tolist() == [4, 5, 6, 6]
 
@@ -86,7 +95,11 @@ def test_adaptive_td_horizon() -> None:
     assert adaptive_td(cfg, ages).tolist() == [5, 5, 4, 3, 2, 1]
     cfg2 = _cfg(td_steps=3, auto_td_steps=10)
     plan = plan_targets(
-        [_block(8, True)], _sample([0, 0], [0, 0], ids=[95, 70]), cfg2, next_id=100, num_actions=2,
+        [_block(8, True)],
+        _sample([0, 0], [0, 0], ids=[95, 70]),
+        cfg2,
+        next_id=100,
+        num_actions=2,
         rng=np.random.default_rng(0),
     )
     assert plan.td_steps.tolist() == [3, 1]
