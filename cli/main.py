@@ -8,6 +8,7 @@ inside ``run`` so that ``ficc --help`` stays fast.
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import pkgutil
 import sys
@@ -47,8 +48,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return err.exit_code
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        print(
+            "interrupted; a training run continues from its last checkpoint when run again with --resume",
+            file=sys.stderr,
+        )
         return 130
+    except OSError as err:
+        # A full disk is the user's to fix, wherever it strikes; every write is atomic, so the old files stand.
+        if err.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        where = f" while writing {err.filename}" if err.filename else ""
+        print(
+            f"error: disk full{where}; nothing half-written was kept: free space and run the command again "
+            "(with --resume for a training run)",
+            file=sys.stderr,
+        )
+        return 2
 
 
 if __name__ == "__main__":

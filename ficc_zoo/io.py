@@ -90,3 +90,37 @@ def atomic_dir(path: str | os.PathLike[str], overwrite: bool = True) -> Iterator
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def remove_stale_temps(directory: str | os.PathLike[str]) -> list[Path]:
+    """Clean up after atomic writes that a kill interrupted; returns what was removed or restored.
+
+    A killed write leaves ``.NAME.XXXX.tmp`` (a file or folder) beside its target, and a kill inside
+    :func:`atomic_dir`'s swap can leave the previous version as ``.NAME.old-PID`` with ``NAME`` gone:
+    that one is complete, so it is put back. Call this only on a directory no other process writes to
+    (a run directory being resumed).
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        return []
+    touched = []
+    for entry in sorted(directory.iterdir()):
+        name = entry.name
+        if not name.startswith("."):
+            continue
+        if name.endswith(".tmp"):
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry, ignore_errors=True)
+            else:
+                with contextlib.suppress(OSError):
+                    entry.unlink()
+            touched.append(entry)
+        elif ".old-" in name:
+            target = directory / name[1:].rsplit(".old-", 1)[0]
+            # The old copy of a temp folder (nested atomic writes) is as stale as the temp itself.
+            if target.exists() or target.name.startswith("."):
+                shutil.rmtree(entry, ignore_errors=True)
+            else:
+                os.replace(entry, target)
+            touched.append(entry)
+    return touched

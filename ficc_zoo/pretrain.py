@@ -20,6 +20,7 @@ import contextlib
 import copy
 import ctypes
 import dataclasses
+import errno
 import json
 import math
 import os
@@ -40,7 +41,7 @@ from .augment import AugmentConfig, Augmenter
 from .checkpoint import load_state, save_checkpoint
 from .config import FICCConfig, parse_override
 from .errors import CheckpointError, ConfigError, DataError
-from .io import atomic_dir, atomic_write_json
+from .io import atomic_dir, atomic_write_json, remove_stale_temps
 from .logging_utils import MetricsLogger
 from .model import FICCLoss, FICCModel, count_parameters
 
@@ -665,6 +666,10 @@ class Trainer:
                     f"cannot resume {self.run_dir}: the {what} differs from the saved run ({diff}); use the "
                     "same preset, --set values and data, or start a new run with another --out"
                 )
+        if self.dist.is_main:
+            # A kill during a checkpoint write leaves hidden temp copies; nothing else writes here now.
+            for folder in (self.run_dir, self.run_dir / "checkpoints"):
+                remove_stale_temps(folder)
         found = _checkpoint_dirs(self.run_dir)
         if not found:
             if self.dist.is_main:
@@ -746,18 +751,29 @@ class Trainer:
         )
         if improved:
             self.best_val = score
-        with atomic_dir(directory) as tmp:
-            save_checkpoint(self.model, tmp, metrics=metrics)
-            meta = {
-                "step": step,
-                "best_val": self.best_val,
-                "seed": self.config.seed,
-                "world_size": self.dist.world_size,
-                "saved_at": time.time(),
-            }
-            _save_trainer_state(tmp, self.model, self.optimizer, meta)
-        if improved:
-            save_checkpoint(self.model, self.run_dir / "best", metrics=metrics)
+        try:
+            with atomic_dir(directory) as tmp:
+                save_checkpoint(self.model, tmp, metrics=metrics)
+                meta = {
+                    "step": step,
+                    "best_val": self.best_val,
+                    "seed": self.config.seed,
+                    "world_size": self.dist.world_size,
+                    "saved_at": time.time(),
+                }
+                _save_trainer_state(tmp, self.model, self.optimizer, meta)
+            if improved:
+                save_checkpoint(self.model, self.run_dir / "best", metrics=metrics)
+        except OSError as e:
+            if e.errno not in (errno.ENOSPC, errno.EDQUOT):
+                raise
+            # atomic_dir has removed the partial copy; the previous checkpoints are untouched.
+            kept = _checkpoint_dirs(self.run_dir)
+            kept_text = f"the last complete checkpoint is {kept[-1][1]}" if kept else "no checkpoint was kept"
+            raise CheckpointError(
+                f"disk full while writing the checkpoint at step {step} in {self.run_dir}; {kept_text}: free "
+                "space, then run the same command with --resume"
+            ) from None
         for _, old in _checkpoint_dirs(self.run_dir)[: -self.config.keep_last]:
             shutil.rmtree(old, ignore_errors=True)
         return directory

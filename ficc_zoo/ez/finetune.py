@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from ..errors import CheckpointError, ConfigError, EnvError
-from ..io import atomic_dir, atomic_write_json
+from ..io import atomic_dir, atomic_write_json, remove_stale_temps
 from .config import EZConfig
 from .hns import game_name, human_normalized_score
 from .learner import Learner
@@ -287,6 +287,9 @@ def finetune(
         "finished": False,
     }
     ckpt = run_dir / "checkpoint"
+    if resume:
+        # What a kill during a checkpoint write left behind (hidden temp copies).
+        remove_stale_temps(run_dir)
     if resume and (ckpt / "state.json").is_file():
         from safetensors.torch import load_file
 
