@@ -25,6 +25,11 @@ class AugmentConfig:
     pad: int = 4
     #: Std of the multiplicative intensity noise (EfficientZero / FICC: 0.05, clipped at 2 sigma).
     intensity: float = 0.05
+    #: Draw one shift and intensity per window instead of per observation (the paper's and released
+    #: code's choice). Independent shifts of s_t and s_{t+1} move the whole frame by up to 2 * pad
+    #: pixels, drowning the few-pixel motion the LAG must read; a short run then learns a LAG that
+    #: only sees augmentation, and collapses onto one code on clean data.
+    per_window: bool = False
 
     @property
     def enabled(self) -> bool:
@@ -60,15 +65,21 @@ class Augmenter:
     def reseed(self, seed: int) -> None:
         self.generator.manual_seed(seed)
 
-    def __call__(self, x: Tensor) -> Tensor:
+    def __call__(self, x: Tensor, window: int = 1) -> Tensor:
+        """Augment images ``x`` (N, C, H, W); each run of ``window`` consecutive images is one window."""
         cfg = self.config
         n = x.shape[0]
+        group = window if cfg.per_window else 1
+        if n % group:
+            raise ValueError(f"{n} images do not split into windows of {group}")
+        draws = n // group
         if cfg.pad > 0:
-            offsets = torch.randint(-cfg.pad, cfg.pad + 1, (2, n), generator=self.generator)
-            offsets = offsets.to(x.device, non_blocking=True)
+            offsets = torch.randint(-cfg.pad, cfg.pad + 1, (2, draws), generator=self.generator)
+            offsets = offsets.repeat_interleave(group, dim=1).to(x.device, non_blocking=True)
             x = shift(x, offsets[0], offsets[1])
         if cfg.intensity > 0:
-            noise = torch.randn((n, 1, 1, 1), generator=self.generator).clamp_(-2.0, 2.0)
+            noise = torch.randn((draws, 1, 1, 1), generator=self.generator).clamp_(-2.0, 2.0)
+            noise = noise.repeat_interleave(group, dim=0)
             x = x * (1.0 + cfg.intensity * noise).to(device=x.device, dtype=x.dtype)
         return x
 

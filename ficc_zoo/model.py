@@ -298,11 +298,12 @@ class FICCModel(nn.Module):
             target = self.projection(target).detach()
         return -F.cosine_similarity(pred, target, dim=-1)
 
-    def loss(self, frames: Tensor, augment: Callable[[Tensor], Tensor] | None = None) -> FICCLoss:
+    def loss(self, frames: Tensor, augment: Callable[[Tensor, int], Tensor] | None = None) -> FICCLoss:
         """The FICC objective on a batch of windows.
 
         ``frames``: (B, T + stack, C, H, W), uint8 or float in [0, 1] (T = ``config.unroll_steps``).
-        ``augment``: optional map over encoder inputs (N, C*stack, H, W); decoder targets stay clean.
+        ``augment``: optional ``augment(images, window)`` over the encoder inputs (B * (T + 1), C*stack, H, W),
+        ``window`` = T + 1 consecutive images per window; decoder targets stay clean.
         """
         cfg = self.config
         t_len = cfg.unroll_steps
@@ -314,7 +315,7 @@ class FICCModel(nn.Module):
         obs = self.observations(x)
         enc_in = obs.flatten(0, 1)
         if augment is not None:
-            enc_in = augment(enc_in)
+            enc_in = augment(enc_in, t_len + 1)
         states = self.representation(enc_in).unflatten(0, (b, t_len + 1))
 
         z_e = self.lag(states[:, :-1].flatten(0, 1), states[:, 1:].flatten(0, 1))

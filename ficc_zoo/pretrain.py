@@ -167,6 +167,7 @@ class PretrainConfig:
                 "lr": 2e-3,
                 "final_lr": 2e-4,
                 "weight_decay": 0.0,
+                "augment": AugmentConfig(per_window=True),
             }
         else:
             raise ConfigError(f"unknown preset {name!r}; choose one of paper, large, tiny, released")
@@ -351,7 +352,7 @@ class _Objective(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, frames: Tensor, augment: Callable[[Tensor], Tensor] | None = None) -> FICCLoss:
+    def forward(self, frames: Tensor, augment: Callable[[Tensor, int], Tensor] | None = None) -> FICCLoss:
         return self.model.loss(frames, augment=augment)
 
 
