@@ -408,6 +408,7 @@ def make_env(
     if num_envs < 1:
         raise EnvError(f"num_envs={num_envs} must be >= 1")
     net, saved = resolve_model(model, device)
+    saved = game_adapter(saved, env_id)
     if adapter is None and saved is not None:
         adapter = saved_adapter(saved, model)
     obs = net.config.obs
@@ -462,6 +463,28 @@ def make_env(
     venv = gym.vector.SyncVectorEnv(fns) if backend == "sync" else gym.vector.AsyncVectorEnv(fns)
     _seed(venv, seed)
     return FICCVectorWrapper(venv, net, **options)
+
+
+def game_adapter(saved: dict[str, Any] | None, env_id: Any) -> dict[str, Any] | None:
+    """The adapter.json content for ``env_id``: multi-game models keep one adapter per game.
+
+    A multi-game checkpoint's adapter.json is ``{"games": {env_id: adapter, ...}}``; Atari ids match by
+    game (``BreakoutNoFrameskip-v4`` and ``ALE/Breakout-v5`` share the adapter). A game without one gets
+    a fresh adapter (None).
+    """
+    if saved is None or "games" not in saved:
+        return saved
+    games = saved["games"] if isinstance(saved["games"], dict) else {}
+    if not isinstance(env_id, str):
+        return None
+    if env_id in games:
+        return games[env_id]
+    wanted = parse_atari_id(env_id)
+    for key, value in games.items():
+        other = parse_atari_id(key)
+        if wanted is not None and other is not None and other.game == wanted.game:
+            return value
+    return None
 
 
 def _seed(env: Any, seed: int | None) -> None:
