@@ -14,6 +14,7 @@ of its file list, and tags are immutable.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -22,6 +23,7 @@ import shutil
 import subprocess
 import tempfile
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -138,6 +140,28 @@ def hub_endpoint(endpoint: str | None = None) -> str:
     return (os.environ.get("HF_ENDPOINT") or constants.ENDPOINT).rstrip("/")
 
 
+@contextlib.contextmanager
+def _only_endpoint(url: str) -> Iterator[None]:
+    """Keep huggingface_hub from contacting any host but ``url`` meanwhile.
+
+    With telemetry on, huggingface_hub builds its user agent from an agent registry it fetches from its
+    import-time ``constants.ENDPOINT`` (huggingface.co unless $HF_ENDPOINT says otherwise), whatever
+    ``endpoint=`` a call was given. When the user chose another endpoint, that side request is dropped
+    by turning telemetry off for the call (it only shortens the user agent).
+    """
+    from huggingface_hub import constants
+
+    if url == constants.ENDPOINT.rstrip("/"):
+        yield
+        return
+    saved = constants.HF_HUB_DISABLE_TELEMETRY
+    constants.HF_HUB_DISABLE_TELEMETRY = True
+    try:
+        yield
+    finally:
+        constants.HF_HUB_DISABLE_TELEMETRY = saved
+
+
 # -- snapshots -----------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Snapshot:
@@ -235,16 +259,17 @@ def pull_from_hub(
         )
     url = hub_endpoint(endpoint)
     try:
-        path = Path(
-            snapshot_download(
-                repo_id,
-                revision=revision,
-                cache_dir=hf_cache_dir(),
-                endpoint=url,
-                token=token,
-                allow_patterns=list(CHECKPOINT_FILES),
+        with _only_endpoint(url):
+            path = Path(
+                snapshot_download(
+                    repo_id,
+                    revision=revision,
+                    cache_dir=hf_cache_dir(),
+                    endpoint=url,
+                    token=token,
+                    allow_patterns=list(CHECKPOINT_FILES),
+                )
             )
-        )
     except hf_errors.RevisionNotFoundError:
         raise HubError(
             f"revision {revision!r} of {repo_id} does not exist on {url}; check the tag or commit"
@@ -263,6 +288,14 @@ def pull_from_hub(
     except hf_errors.HfHubHTTPError as e:
         raise HubError(f"downloading {name} from {url} failed: {_first_line(e)}") from None
     return Snapshot(path, repo_id, path.name, verify_snapshot(path, name))
+
+
+def _is_transport_error(err: BaseException) -> bool:
+    """A connection failure of the HTTP client huggingface_hub uses (httpx, or httpx2 in 2.x)."""
+    return any(
+        cls.__name__ == "TransportError" and cls.__module__.split(".")[0] in ("httpx", "httpx2")
+        for cls in type(err).__mro__
+    )
 
 
 def _first_line(err: BaseException) -> str:
@@ -535,7 +568,7 @@ def push_to_hub(
     api = HfApi(endpoint=url, token=token)
     step = "create_repo"
     try:
-        with tempfile.TemporaryDirectory(prefix="ficc-push-") as tmp:
+        with _only_endpoint(url), tempfile.TemporaryDirectory(prefix="ficc-push-") as tmp:
             files = stage_checkpoint(run_dir, Path(tmp), repo_id, games)
             api.create_repo(repo_id, private=private, exist_ok=True, repo_type="model")
             step = "upload_folder"
@@ -545,10 +578,10 @@ def push_to_hub(
                 commit_message=commit_message or f"Upload FICC checkpoint {run_dir.name}",
                 allow_patterns=list(CHECKPOINT_FILES),
             )
-        revision = str(commit.oid)
-        if tag is not None:
-            step = "create_tag"
-            api.create_tag(repo_id, tag=tag, revision=revision, tag_message=f"ficc-zoo {tag}")
+            revision = str(commit.oid)
+            if tag is not None:
+                step = "create_tag"
+                api.create_tag(repo_id, tag=tag, revision=revision, tag_message=f"ficc-zoo {tag}")
     except hf_errors.HfHubHTTPError as e:
         status = getattr(getattr(e, "response", None), "status_code", None)
         hint = {
@@ -556,7 +589,16 @@ def push_to_hub(
             403: f"the token may not write to {repo_id}; use a write token or an org you belong to",
             409: f"tag {tag!r} already exists; tags are immutable, choose a new one",
         }.get(status or 0, _first_line(e))
+        # A server may echo what it was sent; the token must not reach the terminal or a CI log.
+        hint = hint.replace(token, "<token>")
         raise HubError(f"push to {url}/{repo_id} failed at {step} (HTTP {status}): {hint}") from None
+    except Exception as e:
+        if not _is_transport_error(e):
+            raise
+        raise HubError(
+            f"cannot reach {url} to push {repo_id} ({_first_line(e).replace(token, '<token>')}); check the "
+            "network, --endpoint or HF_ENDPOINT"
+        ) from None
     return _result("hub", url, repo_id, revision, tag, files, run_dir, games)
 
 

@@ -367,6 +367,7 @@ CLI_CASES = [
     Case("register-path-traversal", plain("register", "{ckpt}", "--name", "../evil", "--game", "ALE/Pong-v5", "--registry", "{t}/reg.json"), (r"\.\./evil", r"letters|use")),
     Case("pull-offline-uncached", plain("pull", "org/never-downloaded"), (r"org/never-downloaded is not in the Hugging Face cache", r"unset HF_HUB_OFFLINE"), env={"HF_HUB_OFFLINE": "1"}),
     Case("push-without-token", plain("push", "{ckpt}", "org/model", "--endpoint", "http://127.0.0.1:9"), (r"no Hugging Face token", r"hf auth login"), env=ONLINE),
+    Case("push-unreachable-endpoint", plain("push", "{ckpt}", "org/model", "--endpoint", "http://127.0.0.1:9"), (r"cannot reach http://127\.0\.0\.1:9 to push org/model", r"check the network, --endpoint"), env={**ONLINE, "HF_TOKEN": "hf_" + "x" * 30}),
     Case("finetune-env-steps-too-small", plain("finetune", "CartPole-v1", "--model", "none", "--preset", "cartpole", "--out", "{t}/ft", "--env-steps", "1"), (r"--env-steps 1 is too small", r"at least 2")),
     Case("finetune-unknown-env", plain("finetune", "NoSuchGame-v9", "--model", "none", "--preset", "cartpole", "--out", "{t}/ft"), (r"NoSuchGame-v9", r"check the env id")),
     Case("finetune-resume-nothing", plain("finetune", "CartPole-v1", "--resume", "--out", "{t}/ft"), (r"ft has no run\.json", r"without --resume")),
