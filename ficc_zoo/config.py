@@ -195,7 +195,9 @@ class FICCConfig:
                 "channels": 32,
                 "stem_channels": 16,
                 "decoder_channels": 16,
-                "lag_output_norm": True,
+                # No BatchNorm on z_e (the released code's choice): in short runs the LAG's raw output
+                # shrinks to a ~0.002 spread that the norm blows up into codes made of batch noise, and
+                # in eval mode the drift of the running mean sends every transition to one code.
                 "dead_code_reset": True,
                 # Sparse changes (a paddle, a ball) give the signed MSE almost no gradient in a short
                 # run; the released code's brightened / darkened BCE does, and a lighter observation
