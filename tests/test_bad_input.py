@@ -469,6 +469,7 @@ def test_api_bad_input(
 #: A sample of the CLI catalogue run as real processes: exit status 2, one line, no traceback.
 PROCESS_CASES = [
     "ingest-corrupt-video",
+    "ingest-truncated-video",
     "pretrain-resume-foreign-data",
     "evaluate-pickle-disguised",
     "pull-offline-uncached",
@@ -501,4 +502,7 @@ def test_cli_bad_input_as_real_processes(world: World, tmp_path: Path) -> None:
         assert tree(work) == before, f"{case.id} left files behind"
         assert proc.returncode == 2, f"{case.id}: {proc.returncode}\n{err}"
         assert "Traceback" not in err, f"{case.id}: {err}"
-        check_message(err.strip().splitlines()[-1], case)
+        # Nothing else on stderr (no library noise), except argparse's usage block before the error.
+        *before_error, message = err.strip().splitlines()
+        assert all(line.startswith(("usage:", " ")) for line in before_error), f"{case.id}: {err}"
+        check_message(message, case)

@@ -16,6 +16,11 @@ import numpy as np
 
 from ..errors import DataError
 
+# The FFmpeg inside OpenCV prints its own diagnostics ("moov atom not found", "File ended prematurely")
+# straight to stderr, beside the one-line DataError that says the same with the fix. Set
+# OPENCV_FFMPEG_LOGLEVEL yourself (e.g. 24 for warnings) to see them again.
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".webm", ".gif", ".mov", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv")
 LOSSLESS_SUFFIX = ".mkv"
 LOSSLESS_FOURCC = "FFV1"
