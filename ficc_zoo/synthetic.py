@@ -34,13 +34,13 @@ class SpriteGame:
         lo, hi = self.step, self.size - self.agent - self.step
         pos = rng.integers(lo, hi + 1, size=2)
         d_pos = rng.uniform(0, self.size - self.distractor, size=2)
-        d_vel = rng.choice([-3.0, -2.0, 2.0, 3.0], size=2)
+        d_vel = rng.choice([-4.0, -3.0, 3.0, 4.0], size=2) * self.size / 64
         frames = np.zeros((length, self.size, self.size, 1), dtype=np.uint8)
         actions = rng.integers(0, self.num_actions, size=length - 1)
         for t in range(length):
             frame = frames[t, :, :, 0]
             dy, dx = int(d_pos[0]), int(d_pos[1])
-            frame[dy : dy + self.distractor, dx : dx + self.distractor] = 110
+            frame[dy : dy + self.distractor, dx : dx + self.distractor] = 160
             frame[pos[0] : pos[0] + self.agent, pos[1] : pos[1] + self.agent] = 255
             if t == length - 1:
                 break
