@@ -65,6 +65,7 @@ def main() -> None:
     p.add_argument("--every", type=float, default=0.5, help="seconds between RSS samples")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", help="run directory (default: a temporary one)")
+    p.add_argument("--csv", help="also write every sample to this CSV file")
     args = p.parse_args()
 
     torch.set_num_threads(args.threads)
@@ -114,18 +115,28 @@ def main() -> None:
     stride = max(1, len(samples) // 20)
     for t, step, replay, rss, size in samples[::stride]:
         print(f"{t:7.1f} {step:8d} {replay:7d} {rss:8.1f} {size / 1024:8.1f}")
-    # Judge flatness on the samples well after the buffer filled (allocator warm-up excluded).
-    late = [(s, r) for _, s, rep, r, _ in samples if full_at is not None and s >= 2 * full_at]
-    if len(late) >= 3:
+    # Judge flatness on the samples well after the buffer filled (allocator warm-up excluded). Single
+    # samples swing with transient batch buffers that glibc maps and unmaps, so compare window medians.
+    settled = 2 * full_at if full_at is not None else None
+    late = [(s, r) for _, s, _, r, _ in samples if settled is not None and s >= settled]
+    if len(late) >= 8:
         steps = np.array([s for s, _ in late], dtype=float)
         late_rss = np.array([r for _, r in late])
         slope = float(np.polyfit(steps, late_rss, 1)[0]) * 1000 if np.ptp(steps) > 0 else 0.0
-        print(
-            f"full-buffer samples: {len(late)}, RSS {late_rss.min():.1f}..{late_rss.max():.1f} MiB "
-            f"(spread {np.ptp(late_rss):.1f}), slope {slope:+.2f} MiB per 1k env steps"
+        windows = np.array_split(np.arange(len(late)), 4)
+        medians = ", ".join(
+            f"{int(steps[w[0]])}-{int(steps[w[-1]])}: {np.median(late_rss[w]):.0f}" for w in windows
         )
+        print(
+            f"full-buffer samples (env step >= {settled}): {len(late)}, RSS {late_rss.min():.0f}..."
+            f"{late_rss.max():.0f} MiB, fitted slope {slope:+.2f} MiB per 1k env steps"
+        )
+        print(f"median RSS MiB per quarter (env steps): {medians}")
     else:
         print("too few samples after the buffer filled; raise --env-steps or lower --capacity")
+    if args.csv:
+        rows = ["time_s,env_step,replay,rss_mib,log_bytes"] + [",".join(map(str, row)) for row in samples]
+        Path(args.csv).write_text("\n".join(rows) + "\n")
     records = read_metrics(run)
     log = (run / "metrics.jsonl").stat().st_size
     print(

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 from collections.abc import Callable, Iterator
@@ -420,7 +421,13 @@ def check_message(message: str, case: Case) -> None:
     assert message and "\n" not in message.strip(), f"not one line: {message!r}"
     assert "Traceback" not in message
     for pattern in case.expect:
-        assert __import__("re").search(pattern, message), f"{pattern!r} not in {message!r}"
+        assert re.search(pattern, message), f"{pattern!r} not in {message!r}"
+
+
+def test_the_catalogue_holds_at_least_25_distinct_cases() -> None:
+    ids = [c.id for c in CLI_CASES + API_CASES]
+    assert len(ids) == len(set(ids)) >= 25
+    assert all(len(c.expect) >= 2 for c in CLI_CASES + API_CASES), "each case checks the thing and the fix"
 
 
 @pytest.mark.parametrize("case", CLI_CASES, ids=lambda c: c.id)
@@ -442,7 +449,7 @@ def test_cli_bad_input(
     except SystemExit as exit_:  # argparse rejects a flag
         code = int(exit_.code or 0)
     out, err = capsys.readouterr()
-    assert code != 0, out + err
+    assert code != 0 and out == "", out + err
     lines = [line for line in err.splitlines() if line.strip()]
     # argparse prints its usage first; the message itself is the last line, and the only error line.
     errors = [line for line in lines if "error:" in line]
