@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 from collections.abc import Callable, Iterator
@@ -33,6 +34,7 @@ from ficc_zoo.config import FICCConfig, ObsConfig
 from ficc_zoo.data import open_dataset
 from ficc_zoo.data.video import write_video
 from ficc_zoo.errors import CheckpointError, ConfigError, DataError, EnvError, FICCError, HubError
+from ficc_zoo.ez.finetune import finetune
 from ficc_zoo.hub import DirRegistry, push_to_hub
 from ficc_zoo.model import FICCModel
 from ficc_zoo.pretrain import PretrainConfig, Trainer, apply_config_overrides
@@ -77,6 +79,7 @@ class World:
     video: Path  # a valid lossless video
     registry: Path  # a team registry.json pinning `bundled` by sha256
     bundled: Path
+    ft: Path  # a CartPole EfficientZero run stopped after its first checkpoint
 
 
 @pytest.fixture(scope="module")
@@ -105,8 +108,13 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> Iterator[World]:
     }
     registry = root / "zoo" / "registry.json"
     registry.write_text(json.dumps({"format": 1, "models": [entry]}))
+    torch.set_num_threads(1)
+    small_ez = {"batch_size": 8, "num_simulations": 2, "num_envs": 1, "eval_episodes": 1, "eval_envs": 1,
+                "checkpoint_interval": 40, "eval_interval": 0, "block_size": 20}  # fmt: skip
+    finetune("CartPole-v1", root / "ft", None, "cartpole", env_steps=200, overrides=small_ez, progress=False,
+             stop_at_env_step=40)  # fmt: skip
     torch.set_num_threads(threads)
-    yield World(root, ckpt, rec, rec_other, root / "run", video, registry, bundled)
+    yield World(root, ckpt, rec, rec_other, root / "run", video, registry, bundled, root / "ft")
 
 
 def copy_ckpt(src: Path, dst: Path) -> Path:
@@ -243,8 +251,15 @@ def tampered_registered(w: World, t: Path) -> list[str]:
     return ["evaluate", "ficc-tiny-pinned", "--data", str(w.rec), "--no-write", "--quiet"]
 
 
+def damaged_finetune_checkpoint(w: World, t: Path) -> list[str]:
+    run = shutil.copytree(w.ft, t / "ft")
+    replay = run / "checkpoint" / "replay.npz"
+    replay.write_bytes(replay.read_bytes()[:200])
+    return ["finetune", "CartPole-v1", "--resume", "--out", str(run), "--no-progress"]
+
+
 def plain(*argv: str) -> Callable[[World, Path], list[str]]:
-    return lambda w, t: [a.format(t=t, ckpt=w.ckpt, rec=w.rec) for a in argv]
+    return lambda w, t: [a.format(t=t, ckpt=w.ckpt, rec=w.rec, run=w.run, ft=w.ft) for a in argv]
 
 
 # -- gymnasium envs the model cannot serve ---------------------------------------------------------
@@ -371,6 +386,9 @@ CLI_CASES = [
     Case("push-unreachable-endpoint", plain("push", "{ckpt}", "org/model", "--endpoint", "http://127.0.0.1:9"), (r"cannot reach http://127\.0\.0\.1:9 to push org/model", r"check the network, --endpoint"), env={**ONLINE, "HF_TOKEN": "hf_" + "x" * 30}),
     Case("finetune-env-steps-too-small", plain("finetune", "CartPole-v1", "--model", "none", "--preset", "cartpole", "--out", "{t}/ft", "--env-steps", "1"), (r"--env-steps 1 is too small", r"at least 2")),
     Case("finetune-unknown-env", plain("finetune", "NoSuchGame-v9", "--model", "none", "--preset", "cartpole", "--out", "{t}/ft"), (r"NoSuchGame-v9", r"check the env id")),
+    Case("finetune-resume-pretrain-run", plain("finetune", "CartPole-v1", "--resume", "--out", "{run}"), (r"run/run\.json was not written by ficc finetune", r"drop --resume")),
+    Case("pretrain-resume-finetune-run", lambda w, t: pretrain_args(w.rec, w.ft, "--resume"), (r"ft/run\.json was not written by ficc pretrain", r"point --out at a pretraining run")),
+    Case("finetune-resume-damaged-checkpoint", damaged_finetune_checkpoint, (r"ft/checkpoint is damaged", r"restore it from a backup")),
     Case("finetune-resume-nothing", plain("finetune", "CartPole-v1", "--resume", "--out", "{t}/ft"), (r"ft has no run\.json", r"without --resume")),
 ]  # fmt: skip
 

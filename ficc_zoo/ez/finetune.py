@@ -218,12 +218,22 @@ def finetune(
     if resume:
         if not run_file.is_file():
             raise CheckpointError(f"{run_dir} has no run.json to resume; start it without --resume")
-        run_info = json.loads(run_file.read_text())
+        try:
+            run_info = json.loads(run_file.read_text())
+        except (OSError, ValueError):
+            run_info = None
+        if not isinstance(run_info, dict) or not {"env_id", "config", "seed"} <= set(run_info):
+            raise ConfigError(
+                f"{run_file} was not written by ficc finetune; point --out at a finetune run or drop --resume"
+            )
         if run_info.get("env_id") != env_id:
             raise ConfigError(
                 f"{run_dir} trains {run_info.get('env_id')}, not {env_id}; resume with the same ENV_ID"
             )
-        cfg = EZConfig.from_dict(run_info["config"])
+        try:
+            cfg = EZConfig.from_dict(run_info["config"])
+        except ConfigError as e:
+            raise ConfigError(f"{run_file}: {e}") from None
         seed = int(run_info["seed"])
         if model is None and run_info.get("model") is not None:
             model = run_info["model"]
@@ -291,13 +301,30 @@ def finetune(
         # What a kill during a checkpoint write left behind (hidden temp copies).
         remove_stale_temps(run_dir)
     if resume and (ckpt / "state.json").is_file():
+        import zipfile
+
+        from safetensors import SafetensorError
         from safetensors.torch import load_file
 
-        saved = json.loads((ckpt / "state.json").read_text())
-        learner.load_state(load_file(str(ckpt / "learner.safetensors")), saved["learner"])
-        buffer.load(ckpt / "replay.npz")
-        rng.bit_generator.state = saved["rng"]
-        torch.set_rng_state(load_file(str(ckpt / "torch_rng.safetensors"))["state"])
+        try:
+            saved = json.loads((ckpt / "state.json").read_text())
+            learner.load_state(load_file(str(ckpt / "learner.safetensors")), saved["learner"])
+            buffer.load(ckpt / "replay.npz")
+            rng.bit_generator.state = saved["rng"]
+            torch.set_rng_state(load_file(str(ckpt / "torch_rng.safetensors"))["state"])
+        except (
+            OSError,
+            ValueError,
+            KeyError,
+            TypeError,
+            RuntimeError,
+            SafetensorError,
+            zipfile.BadZipFile,
+        ) as e:
+            raise CheckpointError(
+                f"{ckpt} is damaged ({e.__class__.__name__}); restore it from a backup, or delete it to "
+                "restart the run from step 0 with --resume"
+            ) from None
         state = saved["run"]
         if adapter is not None and saved.get("adapter") is not None:
             from ..adapter import ActionAdapter
