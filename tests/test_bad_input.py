@@ -34,7 +34,7 @@ from ficc_zoo.config import FICCConfig, ObsConfig
 from ficc_zoo.data import open_dataset
 from ficc_zoo.data.video import write_video
 from ficc_zoo.errors import CheckpointError, ConfigError, DataError, EnvError, FICCError, HubError
-from ficc_zoo.ez.finetune import finetune
+from ficc_zoo.ez.finetune import finetune, load_agent
 from ficc_zoo.hub import DirRegistry, push_to_hub
 from ficc_zoo.model import FICCModel
 from ficc_zoo.pretrain import PretrainConfig, Trainer, apply_config_overrides
@@ -405,6 +405,7 @@ API_CASES = [
     Case("load-path-traversal", lambda w, t: lambda: ficc_zoo.load("org/../x"), (r"org/\.\./x", r"check the path|valid repo id")),
     Case("dir-registry-traversal", dir_registry_traversal, (r"org/\.\./\.\./escape", r"no '\.\.'"), ConfigError),
     Case("push-api-without-token", push_api_no_token, (r"no Hugging Face token", r"HF_TOKEN"), HubError, env=ONLINE),
+    Case("load-agent-ficc-checkpoint", lambda w, t: lambda: load_agent(w.ckpt), (r"ckpt/config\.json is not an EfficientZero agent", r"pass RUN_DIR/agent"), CheckpointError),
     Case("open-dataset-nan", open_dataset_nan, (r"nan\.npy contains NaN", r"fix or drop"), DataError),
 ]  # fmt: skip
 

@@ -115,14 +115,27 @@ def load_agent(directory: str | Path, device: str | torch.device = "cpu") -> EZN
         raise CheckpointError(
             f"{directory} has no config.json; pass RUN_DIR/agent of a finished `ficc finetune`"
         )
-    meta = json.loads(cfg_path.read_text())
-    if meta.get("model_type") != AGENT_MODEL_TYPE:
+    try:
+        meta = json.loads(cfg_path.read_text())
+    except ValueError:
+        meta = None
+    if not isinstance(meta, dict) or meta.get("model_type") != AGENT_MODEL_TYPE:
         raise CheckpointError(
-            f"{cfg_path} is not an EfficientZero agent (model_type != {AGENT_MODEL_TYPE!r})"
+            f"{cfg_path} is not an EfficientZero agent (model_type != {AGENT_MODEL_TYPE!r}); pass RUN_DIR/agent "
+            "of a finished `ficc finetune`"
         )
-    cfg = EZConfig.from_dict(meta["config"])
-    net = EZNetwork(cfg, int(meta["num_actions"]), int(meta["num_codes"]), int(meta["code_dim"]))
-    net.load_state_dict(load_file(str(directory / "model.safetensors")))
+    from safetensors import SafetensorError
+
+    weights = directory / "model.safetensors"
+    try:
+        cfg = EZConfig.from_dict(meta["config"])
+        net = EZNetwork(cfg, int(meta["num_actions"]), int(meta["num_codes"]), int(meta["code_dim"]))
+        net.load_state_dict(load_file(str(weights)))
+    except (KeyError, TypeError, ValueError, OSError, RuntimeError, SafetensorError) as e:
+        raise CheckpointError(
+            f"{directory} is a damaged agent ({e.__class__.__name__} reading {weights.name}); restore the "
+            "folder or run `ficc finetune` again"
+        ) from None
     return net.to(device).eval()
 
 
