@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 import torch
+from ficc_zoo.cli.main import main
 
 from ficc_zoo import FICCConfig, FICCModel
-from ficc_zoo.cli.main import main
 
 pytest.importorskip("matplotlib")
 
