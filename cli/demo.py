@@ -61,8 +61,10 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     print(f"model {args.model}: {model.config.obs.shape} pixels -> latent state {model.config.state_shape}")
 
-    # Rebuild the adapter often: a demo plays hundreds of steps, not the paper's thousands.
-    env = ficc_zoo.make_env(env_id, model=model, device=args.device, adapter_every=100, seed=args.seed)
+    # By name (not the loaded instance) so the checkpoint's own adapter.json seeds the counting table;
+    # rebuild often: a demo plays hundreds of steps, not the paper's thousands.
+    env = ficc_zoo.make_env(env_id, model=args.model, device=args.device, adapter_every=100, seed=args.seed)
+    model = env.model
     names = env.unwrapped.get_action_meanings() if hasattr(env.unwrapped, "get_action_meanings") else None
     env.reset(seed=args.seed)
     total_reward, episodes = 0.0, 0
@@ -79,7 +81,10 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"played {args.steps} steps of {env_id} ({episodes} episodes ended, clipped reward {total_reward:.0f})"
     )
-    print("action adapter M(a) (Algorithm 1) and how often the LAG code agrees with it:")
+    print(
+        f"action adapter M(a) (Algorithm 1) over {adapter.total} transitions (the checkpoint's adapter.json, "
+        "if any, plus this play) and how often the LAG code agrees with it:"
+    )
     purity = adapter.purity
     for a in range(adapter.num_actions):
         label = names[a] if names and a < len(names) else str(a)

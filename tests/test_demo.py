@@ -24,7 +24,7 @@ def test_demo_plays_fits_the_adapter_and_draws(tmp_path: Path, capsys: pytest.Ca
     text = capsys.readouterr().out
     for action in ("NOOP", "FIRE", "RIGHT", "LEFT"):
         assert f"{action} -> latent code" in text
-    assert "agreement over the last 120 transitions" in text
+    assert "agreement over the last 120 transitions" in text and "over 120 transitions" in text
     for name in ("rollout", "latent_effects", "counting_table"):
         assert f"wrote {name}" in text
     pngs = sorted(p.name for p in out.glob("*.png"))
