@@ -48,11 +48,13 @@ TRAIN = [f"train.checkpoint_every={EVERY}", "train.log_every=1", "train.val_batc
          "train.threads=1", "train.progress=false"]  # fmt: skip
 
 #: CartPole EfficientZero small enough for two shared cores; checkpoints every 100 env steps.
-CARTPOLE = {"batch_size": 16, "num_simulations": 4, "num_envs": 2, "eval_episodes": 2, "eval_envs": 2,
+CARTPOLE = {"batch_size": 16, "num_simulations": 16, "num_envs": 2, "eval_episodes": 2, "eval_envs": 2,
             "eval_max_episode_steps": 60, "checkpoint_interval": 100, "eval_interval": 1000,
             "log_interval": 10, "block_size": 30}  # fmt: skip
+
 FT_STEPS = 300
 FT_EVERY = CARTPOLE["checkpoint_interval"]
+FT_EPISODE_SLACK = 60
 
 
 @pytest.fixture(autouse=True)
@@ -216,7 +218,9 @@ def test_finetune_kill9_mid_checkpoint_then_ctrl_c_then_resume(tmp_path: Path) -
     assert first.wait(60) == -signal.SIGKILL
     kept = assert_finetune_checkpoint_whole(run)
     reached = max(int(r["step"]) for r in read_metrics(run))
-    assert kept >= FT_EVERY and reached - kept <= FT_EVERY, (reached, kept)
+    # EfficientZero checkpoints only between episodes (exact resume), so one interval is
+    # checkpoint_interval env steps plus the episodes still running when it fell due.
+    assert kept >= FT_EVERY and reached - kept <= FT_EVERY + FT_EPISODE_SLACK, (reached, kept)
 
     # Ctrl-C exits cleanly in one line; the checkpoint on disk stays whole and resumable.
     second = start(finetune_cmd(run, "--resume"))
