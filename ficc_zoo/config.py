@@ -271,6 +271,19 @@ def _build(cls: Any, data: dict[str, Any], prefix: str) -> Any:
         raise ConfigError(f"invalid config: {e}") from None
 
 
+def parse_value(raw: str, default: Any) -> Any:
+    """``raw`` as the type of ``default`` (bool accepts true/false/1/0/yes/no); ValueError if it is not."""
+    if isinstance(default, bool):
+        if raw.lower() not in ("true", "false", "1", "0", "yes", "no"):
+            raise ValueError(raw)
+        return raw.lower() in ("true", "1", "yes")
+    if isinstance(default, int):
+        return int(raw)
+    if isinstance(default, float):
+        return float(raw)
+    return raw
+
+
 def parse_override(text: str) -> tuple[str, Any]:
     """Parse a ``key=value`` CLI override (``obs.height=84``, ``quantize=false``) into a typed pair."""
     if "=" not in text:
@@ -283,18 +296,8 @@ def parse_override(text: str) -> tuple[str, Any]:
     if name not in types or name == "obs":
         raise ConfigError(f"unknown config field {key!r}; see the FICCConfig docs for the field names")
     default = getattr(target(), name) if target is ObsConfig else getattr(FICCConfig(), name)
-    value: Any
     try:
-        if isinstance(default, bool):
-            if raw.lower() not in ("true", "false", "1", "0", "yes", "no"):
-                raise ValueError(raw)
-            value = raw.lower() in ("true", "1", "yes")
-        elif isinstance(default, int):
-            value = int(raw)
-        elif isinstance(default, float):
-            value = float(raw)
-        else:
-            value = raw
+        value = parse_value(raw, default)
     except ValueError:
         raise ConfigError(
             f"override {key}={raw!r} has the wrong type; expected {type(default).__name__}"

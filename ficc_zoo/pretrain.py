@@ -39,7 +39,7 @@ from torch import Tensor, nn
 
 from .augment import AugmentConfig, Augmenter
 from .checkpoint import load_state, save_checkpoint
-from .config import FICCConfig, parse_override
+from .config import FICCConfig, parse_override, parse_value
 from .errors import CheckpointError, ConfigError, DataError
 from .io import atomic_dir, atomic_write_json, remove_stale_temps
 from .logging_utils import MetricsLogger
@@ -212,17 +212,7 @@ def parse_train_override(text: str) -> tuple[str, Any]:
     else:
         raise ConfigError(f"unknown train field 'train.{key}'; see `ficc pretrain --help`")
     try:
-        value: Any
-        if isinstance(default, bool):
-            if raw.lower() not in ("true", "false", "1", "0", "yes", "no"):
-                raise ValueError(raw)
-            value = raw.lower() in ("true", "1", "yes")
-        elif isinstance(default, int):
-            value = int(raw)
-        elif isinstance(default, float):
-            value = float(raw)
-        else:
-            value = raw
+        value = parse_value(raw, default)
     except ValueError:
         raise ConfigError(
             f"train.{key}={raw!r} has the wrong type; expected {type(default).__name__}"
