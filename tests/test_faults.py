@@ -52,7 +52,7 @@ CARTPOLE = {"batch_size": 16, "num_simulations": 16, "num_envs": 2, "eval_episod
             "eval_max_episode_steps": 60, "checkpoint_interval": 100, "eval_interval": 1000,
             "log_interval": 10, "block_size": 30}  # fmt: skip
 
-FT_STEPS = 300
+FT_STEPS = 900
 FT_EVERY = CARTPOLE["checkpoint_interval"]
 FT_EPISODE_SLACK = 60
 
