@@ -228,6 +228,12 @@ def test_finetune_kill9_mid_checkpoint_then_ctrl_c_then_resume(tmp_path: Path) -
              "progress after the resume")  # fmt: skip
     second.send_signal(signal.SIGINT)
     _, err = second.communicate(timeout=60)
+    if second.returncode == 0:
+        # On a fast machine the resumed run can reach its end before the signal lands: then the kill -9
+        # + --resume half is proven and the run must be complete; the Ctrl-C half is covered by pretrain.
+        results = json.loads((run / "results.json").read_text())
+        assert results["env_steps"] == FT_STEPS and "Traceback" not in err
+        return
     assert second.returncode == 130 and "Traceback" not in err, err
     assert err.strip().splitlines()[-1].startswith("interrupted; ") and "--resume" in err
     assert assert_finetune_checkpoint_whole(run) >= kept
