@@ -43,6 +43,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="override an EZConfig field, e.g. --set num_simulations=25 (repeatable)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ray = p.add_argument_group("Ray backend (pip install 'ficc-zoo[ray]'; see docs/efficientzero.md)")
+    ray.add_argument(
+        "--backend",
+        choices=["local", "ray"],
+        default="local",
+        help="local: one process, deterministic (default); ray: self-play and reanalysis in Ray actors",
+    )
+    ray.add_argument("--num-selfplay-workers", type=positive_int, default=1, metavar="N")
+    ray.add_argument("--num-reanalyze-workers", type=positive_int, default=1, metavar="M")
+    ray.add_argument(
+        "--address", default=None, help="a running Ray cluster (e.g. auto, or HOST:6379); default: start one"
+    )
+    ray.add_argument(
+        "--worker-cpus",
+        type=float,
+        default=1.0,
+        metavar="C",
+        help="CPUs each self-play / reanalysis worker reserves (fractions allowed, default 1)",
+    )
     p.set_defaults(func=run)
 
 
@@ -83,6 +102,22 @@ def run(args: argparse.Namespace) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
+    ray_options = None
+    ray_flags = args.num_selfplay_workers != 1 or args.num_reanalyze_workers != 1 or args.address
+    if args.backend != "ray" and ray_flags:
+        raise ConfigError("--num-*-workers and --address need --backend ray")
+    if args.backend == "ray":
+        from ficc_zoo.ez.ray_backend import RayOptions
+
+        if args.worker_cpus <= 0:
+            raise ConfigError(f"--worker-cpus {args.worker_cpus} must be > 0 (e.g. 0.5 or 1)")
+        ray_options = RayOptions(
+            num_selfplay_workers=args.num_selfplay_workers,
+            num_reanalyze_workers=args.num_reanalyze_workers,
+            address=args.address,
+            selfplay_cpus=args.worker_cpus,
+            reanalyze_cpus=args.worker_cpus,
+        )
     if args.model is None and not args.resume:
         raise ConfigError("--model is required: a FICC model name or path, or 'none' to train from scratch")
     results = finetune(
@@ -96,6 +131,8 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         overrides=_overrides(args.set),
         progress=not args.no_progress,
+        backend=args.backend,
+        ray_options=ray_options,
     )
     if results is not None:
         final = results["final"]

@@ -36,3 +36,9 @@ class EnvError(FICCError):
 
 class HubError(FICCError):
     """Pushing to or pulling from a model hub or directory registry failed."""
+
+
+class WorkerError(FICCError):
+    """A distributed worker kept failing; the run stopped at its last checkpoint."""
+
+    exit_code = 1

@@ -22,6 +22,7 @@ import json
 import math
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +35,7 @@ from .config import EZConfig
 from .hns import game_name, human_normalized_score
 from .learner import Learner
 from .networks import EZNetwork
-from .reanalyze import make_batch
+from .reanalyze import Batch, make_batch
 from .replay import ReplayBuffer
 from .selfplay import Collector, EnvFn, evaluate, frame_codec, latent_codes, temperature
 
@@ -206,124 +207,152 @@ def _summary(env_id: str, env_step: int, learner_step: int, returns: list[float]
     }
 
 
-def finetune(
-    env_id: str,
-    out: str | Path,
-    model: Any = None,
-    preset: str | EZConfig = "atari50k",
-    *,
-    env_steps: int | None = None,
-    device: str = "cpu",
-    resume: bool = False,
-    seed: int = 0,
-    overrides: dict[str, Any] | None = None,
-    progress: bool = True,
-    stop_at_env_step: int | None = None,
-) -> dict[str, Any] | None:
-    """Train EfficientZero on ``env_id``; returns the content of ``results.json``.
+class Run:
+    """One fine-tuning run, shared by both backends: config, learner, replay, adapter, counters and logs.
 
-    ``model``: None / ``"none"`` for scratch, a FICC model name, checkpoint path or :class:`FICCModel`.
-    ``stop_at_env_step`` stops after the first checkpoint at or past that step, as an interruption would
-    (returns None); ``resume=True`` then continues the run.
+    A backend only decides who collects and who computes targets (this process, or Ray actors); what is
+    stored, evaluated, checkpointed and reported is defined here once.
     """
-    run_dir = Path(out)
-    run_file = run_dir / "run.json"
-    if resume:
-        if not run_file.is_file():
-            raise CheckpointError(f"{run_dir} has no run.json to resume; start it without --resume")
-        try:
-            run_info = json.loads(run_file.read_text())
-        except (OSError, ValueError):
-            run_info = None
-        if not isinstance(run_info, dict) or not {"env_id", "config", "seed"} <= set(run_info):
-            raise ConfigError(
-                f"{run_file} was not written by ficc finetune; point --out at a finetune run or drop --resume"
-            )
-        if run_info.get("env_id") != env_id:
-            raise ConfigError(
-                f"{run_dir} trains {run_info.get('env_id')}, not {env_id}; resume with the same ENV_ID"
-            )
-        try:
-            cfg = EZConfig.from_dict(run_info["config"])
-        except ConfigError as e:
-            raise ConfigError(f"{run_file}: {e}") from None
-        seed = int(run_info["seed"])
-        if model is None and run_info.get("model") is not None:
-            model = run_info["model"]
-        ficc, model_desc = _resolve_ficc(model, device)
-        if (model_desc is None) != (run_info.get("model") is None):
-            raise ConfigError(
-                f"{run_dir} was started with --model {run_info.get('model') or 'none'}; resume with it"
-            )
-    else:
-        if run_file.exists():
-            raise ConfigError(
-                f"{run_dir} already holds a run; pass --resume to continue it or choose another --out"
-            )
-        ficc, model_desc = _resolve_ficc(model, device)
-        cfg = build_config(preset, ficc.config if ficc is not None else None, env_steps, overrides)
-    num_actions, obs_shape = probe_env(env_id, cfg)
-    if cfg.is_vector and obs_shape != (cfg.vector_obs_dim,):
-        if len(obs_shape) != 1:
-            raise EnvError(f"{env_id} has observations {obs_shape}; the vector preset needs flat ones")
-        cfg = cfg.with_overrides(vector_obs_dim=int(obs_shape[0]))
-    if not cfg.is_vector and obs_shape != cfg.obs.shape:
-        raise EnvError(f"{env_id} gives observations {obs_shape}, the network expects {cfg.obs.shape}")
-    if not resume:
-        atomic_write_json(
-            run_file,
-            {
-                "format": RUN_FORMAT,
-                "env_id": env_id,
-                "model": model_desc,
-                "preset": preset if isinstance(preset, str) else "custom",
-                "seed": seed,
-                "config": cfg.to_dict(),
-            },
-        )
 
-    torch.manual_seed(seed)
-    adapter = None
-    if ficc is not None:
-        from ..adapter import ActionAdapter
+    def __init__(
+        self,
+        env_id: str,
+        out: str | Path,
+        model: Any = None,
+        preset: str | EZConfig = "atari50k",
+        *,
+        env_steps: int | None = None,
+        device: str = "cpu",
+        resume: bool = False,
+        seed: int = 0,
+        overrides: dict[str, Any] | None = None,
+        backend: str = "local",
+    ):
+        run_dir = Path(out)
+        run_file = run_dir / "run.json"
+        if resume:
+            if not run_file.is_file():
+                raise CheckpointError(f"{run_dir} has no run.json to resume; start it without --resume")
+            try:
+                run_info = json.loads(run_file.read_text())
+            except (OSError, ValueError):
+                run_info = None
+            if not isinstance(run_info, dict) or not {"env_id", "config", "seed"} <= set(run_info):
+                raise ConfigError(
+                    f"{run_file} was not written by ficc finetune; point --out at a finetune run or drop --resume"
+                )
+            if run_info.get("env_id") != env_id:
+                raise ConfigError(
+                    f"{run_dir} trains {run_info.get('env_id')}, not {env_id}; resume with the same ENV_ID"
+                )
+            started_with = run_info.get("backend", "local")
+            if started_with != backend:
+                raise ConfigError(
+                    f"{run_dir} was started with --backend {started_with}; resume it with --backend {started_with}"
+                )
+            try:
+                cfg = EZConfig.from_dict(run_info["config"])
+            except ConfigError as e:
+                raise ConfigError(f"{run_file}: {e}") from None
+            seed = int(run_info["seed"])
+            if model is None and run_info.get("model") is not None:
+                model = run_info["model"]
+            ficc, model_desc = _resolve_ficc(model, device)
+            if (model_desc is None) != (run_info.get("model") is None):
+                raise ConfigError(
+                    f"{run_dir} was started with --model {run_info.get('model') or 'none'}; resume with it"
+                )
+        else:
+            if run_file.exists():
+                raise ConfigError(
+                    f"{run_dir} already holds a run; pass --resume to continue it or choose another --out"
+                )
+            ficc, model_desc = _resolve_ficc(model, device)
+            cfg = build_config(preset, ficc.config if ficc is not None else None, env_steps, overrides)
+        num_actions, obs_shape = probe_env(env_id, cfg)
+        if cfg.is_vector and obs_shape != (cfg.vector_obs_dim,):
+            if len(obs_shape) != 1:
+                raise EnvError(f"{env_id} has observations {obs_shape}; the vector preset needs flat ones")
+            cfg = cfg.with_overrides(vector_obs_dim=int(obs_shape[0]))
+        if not cfg.is_vector and obs_shape != cfg.obs.shape:
+            raise EnvError(f"{env_id} gives observations {obs_shape}, the network expects {cfg.obs.shape}")
+        if not resume:
+            atomic_write_json(
+                run_file,
+                {
+                    "format": RUN_FORMAT,
+                    "env_id": env_id,
+                    "model": model_desc,
+                    "preset": preset if isinstance(preset, str) else "custom",
+                    "seed": seed,
+                    "backend": backend,
+                    "config": cfg.to_dict(),
+                },
+            )
+        self.run_dir, self.env_id, self.cfg, self.seed = run_dir, env_id, cfg, seed
+        self.ficc, self.model_desc, self.num_actions = ficc, model_desc, num_actions
 
-        fc = ficc.config
-        net = EZNetwork(cfg, num_actions, fc.num_codes, fc.code_dim)
-        net.load_ficc({k: v.detach().cpu() for k, v in ficc.state_dict().items()})
-        pretrained = set(net.pretrained_parameter_names())
-        adapter = ActionAdapter(num_actions, fc.num_codes, allow_sharing=num_actions > fc.num_codes)
-        net.set_action_map(adapter.build())
-    else:
-        net = EZNetwork(cfg, num_actions)
-        pretrained = set()
-    learner = Learner(cfg, net, pretrained, device=device, seed=seed)
-    codec, stack = frame_codec(cfg)
-    buffer = ReplayBuffer(codec, stack, cfg.replay_capacity, cfg.priority_alpha, cfg.priority_eps)
-    rng = np.random.default_rng(seed)
-    state: dict[str, Any] = {
-        "env_steps": 0,
-        "episodes": 0,
-        "evaluations": [],
-        "since_adapter": 0,
-        "next_eval": cfg.eval_interval or None,
-        "next_checkpoint": cfg.checkpoint_interval or None,
-        "finished": False,
-    }
-    ckpt = run_dir / "checkpoint"
-    if resume:
-        # What a kill during a checkpoint write left behind (hidden temp copies).
-        remove_stale_temps(run_dir)
-    if resume and (ckpt / "state.json").is_file():
+        torch.manual_seed(seed)
+        self.adapter: Any = None
+        if ficc is not None:
+            from ..adapter import ActionAdapter
+
+            fc = ficc.config
+            net = EZNetwork(cfg, num_actions, fc.num_codes, fc.code_dim)
+            net.load_ficc({k: v.detach().cpu() for k, v in ficc.state_dict().items()})
+            pretrained = set(net.pretrained_parameter_names())
+            self.adapter = ActionAdapter(num_actions, fc.num_codes, allow_sharing=num_actions > fc.num_codes)
+            net.set_action_map(self.adapter.build())
+        else:
+            net = EZNetwork(cfg, num_actions)
+            pretrained = set()
+        self.learner = Learner(cfg, net, pretrained, device=device, seed=seed)
+        codec, stack = frame_codec(cfg)
+        self.buffer = ReplayBuffer(codec, stack, cfg.replay_capacity, cfg.priority_alpha, cfg.priority_eps)
+        #: Transitions in replay (a backend whose replay lives elsewhere replaces it).
+        self.replay_len: Callable[[], int] = lambda: len(self.buffer)
+        self.rng = np.random.default_rng(seed)
+        self.state: dict[str, Any] = {
+            "env_steps": 0,
+            "episodes": 0,
+            "evaluations": [],
+            "since_adapter": 0,
+            "next_eval": cfg.eval_interval or None,
+            "next_checkpoint": cfg.checkpoint_interval or None,
+            "finished": False,
+        }
+        self.ckpt = run_dir / "checkpoint"
+        if resume:
+            # What a kill during a checkpoint write left behind (hidden temp copies).
+            remove_stale_temps(run_dir)
+        self.resumed = resume and (self.ckpt / "state.json").is_file()
+        if self.resumed:
+            self._load_checkpoint()
+
+        from ..logging_utils import MetricsLogger
+
+        self.logger = MetricsLogger(run_dir, start_step=self.state["env_steps"] if self.resumed else 0)
+        self.game = game_name(env_id) or env_id.replace("/", "_")
+        self.eval_fns = make_env_fns(env_id, cfg, False, min(cfg.eval_envs, cfg.eval_episodes))
+        self.recent: deque[float] = deque(maxlen=20)
+        self._sums: dict[str, float] = {}
+        self._count = 0
+        self.t_start = time.perf_counter()
+        self._env_t0, self._learn_t0 = self.state["env_steps"], self.learner.step
+
+    # -- checkpoints --------------------------------------------------------------------------------
+    def _load_checkpoint(self) -> None:
         import zipfile
 
         from safetensors import SafetensorError
         from safetensors.torch import load_file
 
+        ckpt = self.ckpt
         try:
             saved = json.loads((ckpt / "state.json").read_text())
-            learner.load_state(load_file(str(ckpt / "learner.safetensors")), saved["learner"])
-            buffer.load(ckpt / "replay.npz")
-            rng.bit_generator.state = saved["rng"]
+            self.learner.load_state(load_file(str(ckpt / "learner.safetensors")), saved["learner"])
+            self.buffer.load(ckpt / "replay.npz")
+            self.rng.bit_generator.state = saved["rng"]
             torch.set_rng_state(load_file(str(ckpt / "torch_rng.safetensors"))["state"])
         except (
             OSError,
@@ -338,67 +367,212 @@ def finetune(
                 f"{ckpt} is damaged ({e.__class__.__name__}); restore it from a backup, or delete it to "
                 "restart the run from step 0 with --resume"
             ) from None
-        state = saved["run"]
-        if adapter is not None and saved.get("adapter") is not None:
+        self.state = saved["run"]
+        if self.adapter is not None and saved.get("adapter") is not None:
             from ..adapter import ActionAdapter
 
-            adapter = ActionAdapter.from_dict(saved["adapter"])
-            learner.set_action_map(adapter.mapping)
-    elif resume:
-        resume = False  # interrupted before its first checkpoint: start over
+            self.adapter = ActionAdapter.from_dict(saved["adapter"])
+            self.learner.set_action_map(self.adapter.mapping)
 
-    from ..logging_utils import MetricsLogger
-
-    logger = MetricsLogger(run_dir, start_step=state["env_steps"] if resume else 0)
-    game = game_name(env_id) or env_id.replace("/", "_")
-
-    def save_checkpoint() -> None:
+    def save_checkpoint(self, save_replay: Callable[[Path], None] | None = None) -> None:
+        """Learner, replay (``save_replay`` writes it where the replay lives), RNGs and counters, atomically."""
         from safetensors.torch import save_file
 
-        tensors, learner_meta = learner.state()
-        with atomic_dir(ckpt) as tmp:
+        tensors, learner_meta = self.learner.state()
+        with atomic_dir(self.ckpt) as tmp:
             save_file(tensors, str(tmp / "learner.safetensors"))
             save_file({"state": torch.get_rng_state()}, str(tmp / "torch_rng.safetensors"))
-            buffer.save(tmp / "replay.npz")
+            (save_replay or self.buffer.save)(tmp / "replay.npz")
             saved = {
                 "learner": learner_meta,
-                "rng": rng.bit_generator.state,
-                "run": state,
-                "adapter": adapter.to_dict() if adapter is not None else None,
+                "rng": self.rng.bit_generator.state,
+                "run": self.state,
+                "adapter": self.adapter.to_dict() if self.adapter is not None else None,
             }
             (tmp / "state.json").write_text(json.dumps(saved) + "\n")
-        if adapter is not None:
-            adapter.save(run_dir / "adapters" / f"{game}.json")
+        if self.adapter is not None:
+            self.adapter.save(self.run_dir / "adapters" / f"{self.game}.json")
 
-    collector = (
-        None
-        if state["finished"]
-        else Collector(cfg, make_env_fns(env_id, cfg, True, cfg.num_envs), num_actions)
-    )
-    eval_fns = make_env_fns(env_id, cfg, False, min(cfg.eval_envs, cfg.eval_episodes))
+    # -- bookkeeping shared by the backends ---------------------------------------------------------
+    def beta(self) -> float:
+        """PER importance exponent, annealed from ``priority_beta`` to 1 over the learner steps."""
+        cfg = self.cfg
+        return cfg.priority_beta + (1.0 - cfg.priority_beta) * self.learner.step / cfg.learner_steps
 
-    def run_eval(tag: str) -> dict[str, Any]:
+    def temperature(self) -> float:
+        return temperature(self.cfg, self.learner.step / self.cfg.learner_steps)
+
+    def log_episodes(self, returns: list[float], lengths: list[int]) -> None:
+        if not returns:
+            return
+        self.state["episodes"] += len(returns)
+        self.recent.extend(returns)
+        self.logger.log(
+            self.state["env_steps"],
+            {
+                "selfplay/return": float(np.mean(returns)),
+                "selfplay/length": float(np.mean(lengths)),
+                "selfplay/episodes": self.state["episodes"],
+            },
+        )
+
+    def update_adapter(self, actions: np.ndarray, codes: np.ndarray) -> None:
+        """Count (real action, latent code) pairs; rebuild the map every ``adapter_interval`` transitions."""
+        assert self.adapter is not None
+        self.adapter.update(actions, codes)
+        self.state["since_adapter"] += len(actions)
+        if self.state["since_adapter"] >= self.cfg.adapter_interval:
+            self.learner.set_action_map(self.adapter.build())
+            self.state["since_adapter"] = 0
+            self.logger.log(self.state["env_steps"], self.adapter.stats())
+
+    def train(self, batch: Batch) -> np.ndarray:
+        """One learner step on a batch; logs every ``log_interval`` steps; returns the new priorities."""
+        priorities, metrics = self.learner.train_step(batch)
+        for key, value in metrics.items():
+            self._sums[key] = self._sums.get(key, 0.0) + value
+        self._count += 1
+        if self.learner.step % self.cfg.log_interval == 0:
+            elapsed = max(time.perf_counter() - self.t_start, 1e-9)
+            record = {k: v / self._count for k, v in self._sums.items()}
+            record.update(
+                {
+                    "learner_step": self.learner.step,
+                    "replay/transitions": self.replay_len(),
+                    "speed/env_steps_per_s": (self.state["env_steps"] - self._env_t0) / elapsed,
+                    "speed/learner_steps_per_s": (self.learner.step - self._learn_t0) / elapsed,
+                }
+            )
+            self.logger.log(self.state["env_steps"], record)
+            self._sums, self._count = {}, 0
+        return priorities
+
+    def eval_due(self) -> bool:
+        st = self.state
+        return st["next_eval"] is not None and self.cfg.env_steps > st["env_steps"] >= st["next_eval"]
+
+    def evaluate(self, tag: str) -> dict[str, Any]:
+        """Evaluation episodes with the online network (argmax of visits, no noise), logged and stored."""
+        state = self.state
         index = len(state["evaluations"])
         returns = evaluate(
-            cfg, eval_fns, learner.net, cfg.eval_episodes, seed=seed * 7919 + 100_003 * (index + 1)
+            self.cfg,
+            self.eval_fns,
+            self.learner.net,
+            self.cfg.eval_episodes,
+            seed=self.seed * 7919 + 100_003 * (index + 1),
         )
-        summary = _summary(env_id, state["env_steps"], learner.step, returns)
+        summary = _summary(self.env_id, state["env_steps"], self.learner.step, returns)
         state["evaluations"].append({**summary, "tag": tag})
-        logger.log(
+        if tag == "periodic":
+            state["next_eval"] += self.cfg.eval_interval
+        self.logger.log(
             state["env_steps"], {"eval/mean_return": summary["mean_return"], "eval/hns": summary["hns"]}
         )
         return summary
 
+    def finish(self, save_replay: Callable[[Path], None] | None = None, **extra: Any) -> dict[str, Any]:
+        """Final evaluation and checkpoint (once), the agent, and ``results.json``."""
+        state = self.state
+        if not state["finished"]:
+            final = self.evaluate("final")
+            state["finished"] = True
+            self.save_checkpoint(save_replay)
+        else:
+            final = next(e for e in reversed(state["evaluations"]) if e["tag"] == "final")
+        adapter = self.adapter
+        save_agent(
+            self.learner.net, self.run_dir / "agent", self.env_id, adapter.to_dict() if adapter else None
+        )
+        results = {
+            "env_id": self.env_id,
+            "game": game_name(self.env_id),
+            "model": self.model_desc,
+            "seed": self.seed,
+            "env_steps": state["env_steps"],
+            "learner_steps": self.learner.step,
+            "episodes": state["episodes"],
+            "final": final,
+            "evaluations": state["evaluations"],
+            "adapter": {"game": self.game, "mapping": adapter.mapping, **adapter.stats()}
+            if adapter is not None
+            else None,
+            "agent": "agent",
+            "wall_time_s_this_session": time.perf_counter() - self.t_start,
+            **extra,
+        }
+        atomic_write_json(self.run_dir / "results.json", results)
+        return results
+
+    def close(self) -> None:
+        self.logger.close()
+
+
+def finetune(
+    env_id: str,
+    out: str | Path,
+    model: Any = None,
+    preset: str | EZConfig = "atari50k",
+    *,
+    env_steps: int | None = None,
+    device: str = "cpu",
+    resume: bool = False,
+    seed: int = 0,
+    overrides: dict[str, Any] | None = None,
+    progress: bool = True,
+    stop_at_env_step: int | None = None,
+    backend: str = "local",
+    ray_options: Any = None,
+) -> dict[str, Any] | None:
+    """Train EfficientZero on ``env_id``; returns the content of ``results.json``.
+
+    ``model``: None / ``"none"`` for scratch, a FICC model name, checkpoint path or :class:`FICCModel`.
+    ``backend``: ``"local"`` (one process, deterministic) or ``"ray"`` (actors, see
+    :mod:`ficc_zoo.ez.ray_backend`; ``ray_options`` is a :class:`~ficc_zoo.ez.ray_backend.RayOptions`).
+    ``stop_at_env_step`` stops after the first checkpoint at or past that step, as an interruption would
+    (returns None); ``resume=True`` then continues the run.
+    """
+    if backend not in ("local", "ray"):
+        raise ConfigError(f"--backend {backend!r}; use 'local' or 'ray'")
+    if backend == "ray":
+        from .ray_backend import RayOptions, check_ray
+
+        check_ray()
+    run = Run(
+        env_id,
+        out,
+        model,
+        preset,
+        env_steps=env_steps,
+        device=device,
+        resume=resume,
+        seed=seed,
+        overrides=overrides,
+        backend=backend,
+    )
+    try:
+        if backend == "ray":
+            from .ray_backend import train_ray
+
+            return train_ray(run, ray_options or RayOptions(), progress=progress)
+        return _train_local(run, progress=progress, stop_at_env_step=stop_at_env_step)
+    finally:
+        run.close()
+
+
+def _train_local(run: Run, progress: bool, stop_at_env_step: int | None) -> dict[str, Any] | None:
+    """The single-process backend: collection and learning interleave, paced by counters."""
+    cfg, state, learner, buffer, rng = run.cfg, run.state, run.learner, run.buffer, run.rng
+    collector = (
+        None
+        if state["finished"]
+        else Collector(cfg, make_env_fns(run.env_id, cfg, True, cfg.num_envs), run.num_actions)
+    )
     from tqdm import tqdm
 
     bar = tqdm(
         total=cfg.env_steps, initial=state["env_steps"], disable=not progress, unit="step", dynamic_ncols=True
     )
-    recent: deque[float] = deque(maxlen=20)
-    sums: dict[str, float] = {}
-    count = 0
-    t_start = time.perf_counter()
-    env_t0, learn_t0 = state["env_steps"], learner.step
     needs_reset = True
     try:
         while collector is not None and (state["env_steps"] < cfg.env_steps or collector.draining):
@@ -408,63 +582,26 @@ def finetune(
             remaining = cfg.env_steps - state["env_steps"]
             if remaining > 0:
                 warm = state["env_steps"] < cfg.random_steps
-                temp = temperature(cfg, learner.step / cfg.learner_steps)
-                res = collector.step(learner.selfplay_net, rng, temp, warm, limit=remaining)
+                res = collector.step(learner.selfplay_net, rng, run.temperature(), warm, limit=remaining)
                 for block in res.blocks:
                     buffer.push(block)
                 state["env_steps"] += res.transitions
                 bar.update(res.transitions)
-                if res.episode_returns:
-                    state["episodes"] += len(res.episode_returns)
-                    recent.extend(res.episode_returns)
-                    logger.log(
-                        state["env_steps"],
-                        {
-                            "selfplay/return": float(np.mean(res.episode_returns)),
-                            "selfplay/length": float(np.mean(res.episode_lengths)),
-                            "selfplay/episodes": state["episodes"],
-                        },
-                    )
-                if adapter is not None and res.actions is not None:
-                    codes = latent_codes(ficc, res.obs, res.next_obs)  # type: ignore[arg-type]
-                    adapter.update(res.actions, codes)
-                    state["since_adapter"] += res.transitions
-                    if state["since_adapter"] >= cfg.adapter_interval:
-                        learner.set_action_map(adapter.build())
-                        state["since_adapter"] = 0
-                        logger.log(state["env_steps"], adapter.stats())
+                run.log_episodes(res.episode_returns, res.episode_lengths)
+                if run.adapter is not None and res.actions is not None:
+                    assert res.obs is not None and res.next_obs is not None
+                    run.update_adapter(res.actions, latent_codes(run.ficc, res.obs, res.next_obs))
             # Learner steps due for the transitions collected so far.
             due = learner_target(cfg, state["env_steps"])
             while learner.step < due and len(buffer):
-                beta = cfg.priority_beta + (1.0 - cfg.priority_beta) * learner.step / cfg.learner_steps
-                sample = buffer.sample(cfg.batch_size, beta, rng)
-                batch = make_batch(buffer, sample, cfg, learner.target_net, num_actions, rng)
-                priorities, metrics = learner.train_step(batch)
-                buffer.update_priorities(sample.ids, priorities)
-                for key, value in metrics.items():
-                    sums[key] = sums.get(key, 0.0) + value
-                count += 1
+                sample = buffer.sample(cfg.batch_size, run.beta(), rng)
+                batch = make_batch(buffer, sample, cfg, learner.target_net, run.num_actions, rng)
+                buffer.update_priorities(sample.ids, run.train(batch))
                 if learner.step % cfg.log_interval == 0:
-                    elapsed = max(time.perf_counter() - t_start, 1e-9)
-                    record = {k: v / count for k, v in sums.items()}
-                    record.update(
-                        {
-                            "learner_step": learner.step,
-                            "replay/transitions": len(buffer),
-                            "speed/env_steps_per_s": (state["env_steps"] - env_t0) / elapsed,
-                            "speed/learner_steps_per_s": (learner.step - learn_t0) / elapsed,
-                        }
-                    )
-                    logger.log(state["env_steps"], record)
-                    sums, count = {}, 0
+                    recent = run.recent
                     bar.set_postfix(learner=learner.step, ret=f"{np.mean(recent):.1f}" if recent else "-")
-            if (
-                state["next_eval"] is not None
-                and state["env_steps"] >= state["next_eval"]
-                and state["env_steps"] < cfg.env_steps
-            ):
-                run_eval("periodic")
-                state["next_eval"] += cfg.eval_interval
+            if run.eval_due():
+                run.evaluate("periodic")
             if state["next_checkpoint"] is not None and state["env_steps"] >= state["next_checkpoint"]:
                 if state["env_steps"] >= cfg.env_steps:
                     # The budget is spent; the final checkpoint follows the last learner steps.
@@ -476,7 +613,7 @@ def finetune(
                     if collector.idle:
                         while state["next_checkpoint"] <= state["env_steps"]:
                             state["next_checkpoint"] += cfg.checkpoint_interval
-                        save_checkpoint()
+                        run.save_checkpoint()
                         needs_reset = True
                         collector.draining = False
                         if stop_at_env_step is not None and state["env_steps"] >= stop_at_env_step:
@@ -485,44 +622,22 @@ def finetune(
                 collector.draining = False
         # Whatever learner steps the schedule still owes (the last partial pacing window).
         while learner.step < cfg.learner_steps and len(buffer):
-            beta = cfg.priority_beta + (1.0 - cfg.priority_beta) * learner.step / cfg.learner_steps
-            sample = buffer.sample(cfg.batch_size, beta, rng)
-            priorities, _ = learner.train_step(
-                make_batch(buffer, sample, cfg, learner.target_net, num_actions, rng)
-            )
-            buffer.update_priorities(sample.ids, priorities)
-        if not state["finished"]:
-            final = run_eval("final")
-            state["finished"] = True
-            save_checkpoint()
-        else:
-            final = next(e for e in reversed(state["evaluations"]) if e["tag"] == "final")
-        adapter_dict = adapter.to_dict() if adapter is not None else None
-        save_agent(learner.net, run_dir / "agent", env_id, adapter_dict)
-        elapsed = time.perf_counter() - t_start
-        results = {
-            "env_id": env_id,
-            "game": game_name(env_id),
-            "model": model_desc,
-            "seed": seed,
-            "env_steps": state["env_steps"],
-            "learner_steps": learner.step,
-            "episodes": state["episodes"],
-            "final": final,
-            "evaluations": state["evaluations"],
-            "adapter": {"game": game, "mapping": adapter.mapping, **adapter.stats()}
-            if adapter is not None
-            else None,
-            "agent": "agent",
-            "wall_time_s_this_session": elapsed,
-        }
-        atomic_write_json(run_dir / "results.json", results)
-        return results
+            sample = buffer.sample(cfg.batch_size, run.beta(), rng)
+            batch = make_batch(buffer, sample, cfg, learner.target_net, run.num_actions, rng)
+            buffer.update_priorities(sample.ids, run.train(batch))
+        return run.finish()
     finally:
         bar.close()
-        logger.close()
         if collector is not None:
             collector.close()
 
 
-__all__ = ["build_config", "finetune", "learner_target", "load_agent", "make_env_fns", "save_agent"]
+__all__ = [
+    "Run",
+    "build_config",
+    "finetune",
+    "learner_target",
+    "load_agent",
+    "make_env_fns",
+    "save_agent",
+]

@@ -84,7 +84,9 @@ class Learner:
 
     # -- one update -------------------------------------------------------------------------------
     def _to(self, x: np.ndarray, dtype: torch.dtype | None = None) -> Tensor:
-        t = torch.from_numpy(np.ascontiguousarray(x))
+        # Batches from Ray arrive as read-only views of the object store; torch wants writable memory.
+        x = np.ascontiguousarray(x) if x.flags.writeable else np.array(x)
+        t = torch.from_numpy(x)
         return t.to(self.device, dtype=dtype) if dtype is not None else t.to(self.device)
 
     def _aug(self, x: Tensor) -> Tensor:

@@ -15,7 +15,7 @@ import torch
 
 from .config import EZConfig
 from .networks import EZNetwork, InitialOutput
-from .replay import ReplayBuffer, Sample
+from .replay import ReplayBuffer, ReplayView, Sample
 from .search import run_search
 from .targets import plan_targets
 
@@ -53,14 +53,14 @@ def _infer(net: EZNetwork, obs: np.ndarray) -> InitialOutput:
 
 
 def make_batch(
-    buffer: ReplayBuffer,
+    buffer: ReplayBuffer | ReplayView,
     sample: Sample,
     cfg: EZConfig,
     target_net: EZNetwork,
     num_actions: int,
     rng: np.random.Generator,
 ) -> Batch:
-    """Targets for ``sample`` (``target_net`` must be in eval mode)."""
+    """Targets for ``sample`` from a buffer or a :meth:`~ReplayBuffer.view` of it (``target_net`` in eval mode)."""
     plan = plan_targets(buffer.blocks, sample, cfg, buffer.next_id, num_actions, rng)
     b_count, k1 = plan.mask.shape
     block_of = np.repeat(sample.blocks[:, None], k1, axis=1)

@@ -153,6 +153,37 @@ class EpisodeWriter:
         return done
 
 
+def stack_observations(
+    blocks: list[GameBlock], codec: FrameCodec, stack: int, block_idx: np.ndarray, positions: np.ndarray
+) -> np.ndarray:
+    """Decode and stack the observations at (block, position) pairs, each frame decoded once."""
+    cache: dict[tuple[int, int], np.ndarray] = {}
+    out = []
+    for b, t in zip(np.asarray(block_idx).tolist(), np.asarray(positions).tolist()):
+        block = blocks[b]
+        frames = []
+        for j in range(t, t + stack):
+            key = (b, j)
+            if key not in cache:
+                cache[key] = codec.decode(block.frames[j])
+            frames.append(cache[key])
+        out.append(frames[0] if stack == 1 else np.concatenate(frames, axis=0))
+    return np.stack(out)
+
+
+@dataclass
+class ReplayView:
+    """Some blocks of a buffer plus its ``next_id``: everything target computation reads."""
+
+    blocks: list[GameBlock]
+    codec: FrameCodec
+    stack: int
+    next_id: int
+
+    def observations(self, blocks: np.ndarray, positions: np.ndarray) -> np.ndarray:
+        return stack_observations(self.blocks, self.codec, self.stack, blocks, positions)
+
+
 @dataclass
 class Sample:
     """Indices of a sampled batch: block index, position in block, global id, importance weight."""
@@ -233,18 +264,17 @@ class ReplayBuffer:
     # -- observations -----------------------------------------------------------------------------
     def observations(self, blocks: np.ndarray, positions: np.ndarray) -> np.ndarray:
         """Stacked observations at (block, position) pairs: (N, C*stack, H, W) or (N, D)."""
-        cache: dict[tuple[int, int], np.ndarray] = {}
-        out = []
-        for b, t in zip(np.asarray(blocks).tolist(), np.asarray(positions).tolist()):
-            block = self.blocks[b]
-            frames = []
-            for j in range(t, t + self.stack):
-                key = (b, j)
-                if key not in cache:
-                    cache[key] = self.codec.decode(block.frames[j])
-                frames.append(cache[key])
-            out.append(frames[0] if self.stack == 1 else np.concatenate(frames, axis=0))
-        return np.stack(out)
+        return stack_observations(self.blocks, self.codec, self.stack, blocks, positions)
+
+    def view(self, sample: Sample) -> tuple[ReplayView, Sample]:
+        """The blocks ``sample`` reads, detached from the buffer, and the sample re-indexed into them.
+
+        What a reanalysis worker in another process needs to compute targets: a few blocks instead of
+        the whole buffer. Global ids (and so transition ages) are unchanged.
+        """
+        used, local = np.unique(sample.blocks, return_inverse=True)
+        view = ReplayView([self.blocks[int(b)] for b in used], self.codec, self.stack, self.next_id)
+        return view, Sample(local.astype(np.int64), sample.positions, sample.ids, sample.weights)
 
     # -- persistence (no pickle: .npz of plain arrays, read with allow_pickle=False) ----------------
     def save(self, path: str | Path) -> None:
@@ -306,4 +336,12 @@ class ReplayBuffer:
         )
 
 
-__all__ = ["EpisodeWriter", "FrameCodec", "GameBlock", "ReplayBuffer", "Sample"]
+__all__ = [
+    "EpisodeWriter",
+    "FrameCodec",
+    "GameBlock",
+    "ReplayBuffer",
+    "ReplayView",
+    "Sample",
+    "stack_observations",
+]
