@@ -198,6 +198,7 @@ def test_cartpole_learns_on_ray_and_survives_a_killed_selfplay_actor(
     )
     watcher.join(timeout=5)
     assert res is not None and killed, "the watcher never killed the actor"
+    print("ray cartpole evaluations:", [e["mean_return"] for e in res["evaluations"]], "killed at", killed)
     # The run went on: the whole budget was collected and trained, the dead worker was restarted once.
     assert res["env_steps"] == 20_000 and res["learner_steps"] == 2500
     assert res["backend"]["worker_restarts"] == {"selfplay-1": 1}

@@ -222,7 +222,7 @@ def test_finetune_kill9_mid_checkpoint_then_ctrl_c_then_resume(tmp_path: Path) -
     # checkpoint_interval env steps plus the episodes still running when it fell due.
     assert kept >= FT_EVERY and reached - kept <= FT_EVERY + FT_EPISODE_SLACK, (reached, kept)
 
-    # Ctrl-C exits cleanly in one line; the checkpoint on disk stays whole and resumable.
+    # Ctrl-C saves a new checkpoint and exits cleanly in one line; it stays whole and resumable.
     second = start(finetune_cmd(run, "--resume"))
     wait_for(second, lambda: not hidden_temps(run) and max(int(r["step"]) for r in read_metrics(run)) > kept,
              "progress after the resume")  # fmt: skip
@@ -236,7 +236,8 @@ def test_finetune_kill9_mid_checkpoint_then_ctrl_c_then_resume(tmp_path: Path) -
         return
     assert second.returncode == 130 and "Traceback" not in err, err
     assert err.strip().splitlines()[-1].startswith("interrupted; ") and "--resume" in err
-    assert assert_finetune_checkpoint_whole(run) >= kept
+    # Ctrl-C let the episodes in flight end, then saved: the run lost nothing past that point.
+    assert assert_finetune_checkpoint_whole(run) > kept, err
 
     third = start(finetune_cmd(run, "--resume"))
     _, err = third.communicate(timeout=180)

@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import json
 import math
+import signal
+import sys
 import time
 from collections import deque
 from collections.abc import Callable
@@ -508,6 +510,40 @@ class Run:
         self.logger.close()
 
 
+class StopRequest:
+    """SIGINT / SIGTERM while training: the first asks for a checkpoint and a clean stop, a second SIGINT
+    aborts at once (KeyboardInterrupt). Installed only in the main thread."""
+
+    def __init__(self) -> None:
+        self.signal = 0
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self) -> StopRequest:
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.signal and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.signal = signum
+        print(
+            "ficc finetune: stopping - saving a checkpoint first (Ctrl-C again quits without saving)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+    def __bool__(self) -> bool:
+        return self.signal != 0
+
+
 def finetune(
     env_id: str,
     out: str | Path,
@@ -538,30 +574,38 @@ def finetune(
         from .ray_backend import RayOptions, check_ray
 
         check_ray()
-    run = Run(
-        env_id,
-        out,
-        model,
-        preset,
-        env_steps=env_steps,
-        device=device,
-        resume=resume,
-        seed=seed,
-        overrides=overrides,
-        backend=backend,
-    )
-    try:
-        if backend == "ray":
-            from .ray_backend import train_ray
+    # Installed before anything slow, so that a Ctrl-C at any point after this still ends in a checkpoint.
+    with StopRequest() as stop:
+        run = Run(
+            env_id,
+            out,
+            model,
+            preset,
+            env_steps=env_steps,
+            device=device,
+            resume=resume,
+            seed=seed,
+            overrides=overrides,
+            backend=backend,
+        )
+        try:
+            if backend == "ray":
+                from .ray_backend import train_ray
 
-            return train_ray(run, ray_options or RayOptions(), progress=progress)
-        return _train_local(run, progress=progress, stop_at_env_step=stop_at_env_step)
-    finally:
-        run.close()
+                return train_ray(run, ray_options or RayOptions(), progress=progress, stop=stop)
+            return _train_local(run, progress, stop_at_env_step, stop)
+        finally:
+            run.close()
 
 
-def _train_local(run: Run, progress: bool, stop_at_env_step: int | None) -> dict[str, Any] | None:
-    """The single-process backend: collection and learning interleave, paced by counters."""
+def _train_local(
+    run: Run, progress: bool, stop_at_env_step: int | None, stop: StopRequest
+) -> dict[str, Any] | None:
+    """The single-process backend: collection and learning interleave, paced by counters.
+
+    A checkpoint is written only when every env is between episodes (exact resume), so a stop request
+    lets the episodes in flight finish first; then the run saves and raises KeyboardInterrupt.
+    """
     cfg, state, learner, buffer, rng = run.cfg, run.state, run.learner, run.buffer, run.rng
     collector = (
         None
@@ -602,6 +646,12 @@ def _train_local(run: Run, progress: bool, stop_at_env_step: int | None) -> dict
                     bar.set_postfix(learner=learner.step, ret=f"{np.mean(recent):.1f}" if recent else "-")
             if run.eval_due():
                 run.evaluate("periodic")
+            if stop and state["env_steps"] < cfg.env_steps:
+                if not collector.draining:
+                    collector.drain()
+                if collector.idle:
+                    run.save_checkpoint()
+                    raise KeyboardInterrupt
             if state["next_checkpoint"] is not None and state["env_steps"] >= state["next_checkpoint"]:
                 if state["env_steps"] >= cfg.env_steps:
                     # The budget is spent; the final checkpoint follows the last learner steps.
@@ -634,6 +684,7 @@ def _train_local(run: Run, progress: bool, stop_at_env_step: int | None) -> dict
 
 __all__ = [
     "Run",
+    "StopRequest",
     "build_config",
     "finetune",
     "learner_target",

@@ -41,7 +41,7 @@ import torch
 
 from ..errors import ConfigError, WorkerError
 from .config import EZConfig
-from .finetune import Run, learner_target, make_env_fns
+from .finetune import Run, StopRequest, learner_target, make_env_fns
 from .networks import EZNetwork
 from .reanalyze import Batch, make_batch
 from .replay import GameBlock, ReplayBuffer, ReplayView, Sample
@@ -569,7 +569,9 @@ class _Workers:
             ray.kill(actor)
 
 
-def train_ray(run: Run, options: RayOptions, progress: bool = True) -> dict[str, Any]:
+def train_ray(
+    run: Run, options: RayOptions, progress: bool = True, stop: StopRequest | None = None
+) -> dict[str, Any]:
     """Run ``run`` on a Ray cluster (started locally unless ``options.address``); returns results.json."""
     import ray
 
@@ -600,6 +602,10 @@ def train_ray(run: Run, options: RayOptions, progress: bool = True) -> dict[str,
         workers.publish(version, selfplay=True, target=True)
         collecting = True
         while learner.step < cfg.learner_steps:
+            if stop is not None and stop:
+                # Episodes in flight are dropped on resume anyway: save now, without draining.
+                run.save_checkpoint(workers.save_replay)
+                raise KeyboardInterrupt
             polled = workers.poll()
             bar.update(polled["done"] - state["env_steps"])
             state["env_steps"] = polled["done"]
