@@ -237,3 +237,63 @@ def test_a_worker_out_of_restarts_stops_the_run_and_resume_continues(
         finetune("CartPole-v1", run_dir, None, "cartpole", resume=True, progress=False)
     res = finetune("CartPole-v1", run_dir, None, "cartpole", resume=True, progress=False, backend="ray")
     assert res is not None and res["env_steps"] == 4000 and res["learner_steps"] == 300
+
+
+@pytest.mark.slow
+def test_atari_from_a_ficc_model_fills_the_adapter_on_ray(ray_cluster: Any, tmp_path: Path) -> None:
+    """The FICC path through the actors: codes from the workers' LAG reach the driver's adapter."""
+    from ficc_zoo.config import FICCConfig
+    from ficc_zoo.ez.finetune import load_agent
+    from ficc_zoo.model import FICCModel
+
+    torch.manual_seed(0)
+    model_dir = FICCModel(FICCConfig.preset("tiny")).save_pretrained(tmp_path / "ficc")
+    overrides = {
+        "batch_size": 8,
+        "num_simulations": 3,
+        "num_envs": 2,
+        "eval_episodes": 1,
+        "eval_envs": 1,
+        "eval_max_episode_steps": 40,
+        "adapter_interval": 50,
+        "block_size": 40,
+        "eval_interval": 0,
+        "checkpoint_interval": 0,
+        "log_interval": 5,
+        "learner_steps": 20,
+    }
+    run = tmp_path / "run"
+    opts = RayOptions(num_selfplay_workers=2, selfplay_cpus=0.5)
+    res = finetune(
+        "BreakoutNoFrameskip-v4",
+        run,
+        str(model_dir),
+        "tiny",
+        env_steps=200,
+        overrides=overrides,
+        progress=False,
+        backend="ray",
+        ray_options=opts,
+    )
+    assert res is not None and res["env_steps"] == 200 and res["learner_steps"] == 20
+    adapter = res["adapter"]
+    assert adapter["game"] == "Breakout" and adapter["adapter/transitions"] == 200
+    mapping = adapter["mapping"]
+    assert sorted(mapping.values()) == sorted(set(mapping.values()))
+    agent = load_agent(run / "agent")
+    assert agent.action_to_code.tolist() == [mapping[a] for a in range(4)]
+    assert torch.equal(agent.action_codebook, FICCModel.from_pretrained(model_dir).vq.codebook.weight)
+
+
+@pytest.mark.slow
+def test_cli_runs_the_ray_backend(
+    ray_cluster: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "cli"
+    argv = ["finetune", "CartPole-v1", "--preset", "cartpole", "--model", "none", "--out", str(out)]
+    argv += ["--env-steps", "600", "--backend", "ray", "--num-selfplay-workers", "2", "--worker-cpus", "0.5"]
+    argv += ["--no-progress", "--set", "eval_episodes=2", "--set", "eval_interval=0"]
+    assert main(argv) == 0
+    assert '"mean_return"' in capsys.readouterr().out
+    results = json.loads((out / "results.json").read_text())
+    assert results["backend"]["num_selfplay_workers"] == 2 and results["env_steps"] == 600
