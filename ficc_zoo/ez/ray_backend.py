@@ -151,6 +151,8 @@ class Storage:
         self.learner_step = learner_step
         self.stopped = False
         self.outstanding: dict[str, int] = {}
+        #: Incarnations reported dead: their late calls must not touch the budget.
+        self.dead: set[str] = set()
         self.weights: list[Any] = [0, None]  # [version, ObjectRef of a state dict]
         self.returns: list[float] = []
         self.lengths: list[int] = []
@@ -176,7 +178,7 @@ class Storage:
                     or (0 < cfg.env_steps - self.reserved < n and self._room() > 0)
                 )
             )
-            if self.stopped or self.reserved >= cfg.env_steps:
+            if self.stopped or self.reserved >= cfg.env_steps or worker in self.dead:
                 return 0, False, 0.0, self.weights
             granted = min(n, cfg.env_steps - self.reserved)
             warm = self.reserved < cfg.random_steps
@@ -195,6 +197,8 @@ class Storage:
         codes: np.ndarray | None,
     ) -> None:
         async with self.cond:
+            if worker in self.dead:
+                return  # its grant went back to the budget already; counting it again would overshoot
             granted = self.outstanding.pop(worker, transitions)
             self.reserved -= granted - transitions
             self.done += transitions
@@ -206,8 +210,13 @@ class Storage:
             self.cond.notify_all()
 
     async def release(self, worker: str) -> None:
-        """A worker died: what it was granted but never reported goes back to the budget."""
+        """A worker died: what it was granted but never reported goes back to the budget.
+
+        ``worker`` names one incarnation (a restarted worker gets a new one), so a call of the dead one
+        that was still queued here cannot take or report steps afterwards.
+        """
         async with self.cond:
+            self.dead.add(worker)
             self.reserved -= self.outstanding.pop(worker, 0)
             self.cond.notify_all()
 
@@ -409,6 +418,7 @@ class _Workers:
         self.restarts: dict[str, int] = {}
         self.starts = 0
         self.selfplay: dict[str, Any] = {}  # name -> actor
+        self.incarnation: dict[str, str] = {}  # name -> the id its current actor reports under
         self.selfplay_runs: dict[Any, str] = {}  # run() ref -> name
         self.reanalyze: dict[str, Any] = {}
         self.pending: dict[Any, str] = {}  # batch ref -> reanalysis worker name
@@ -440,17 +450,19 @@ class _Workers:
 
     def _start_selfplay(self, name: str) -> None:
         opts = self.options
+        seed = self._seed()
+        self.incarnation[name] = f"{name}#{self.starts}"
         actor = self._create(
             SelfPlay,
             name,
             opts.selfplay_cpus,
             self.sp_gpus,
-            name,
+            self.incarnation[name],
             self.run.env_id,
             self.cfg_dict,
             self.net_args,
             self.ficc_ref,
-            self._seed(),
+            seed,
             opts.worker_threads,
             self.worker_device if self.sp_gpus > 0 else "cpu",
         )
@@ -492,7 +504,7 @@ class _Workers:
         )
         self.run.logger.log(self.run.state["env_steps"], {f"workers/restarts/{name}": count})
         if name.startswith("selfplay"):
-            self.ray.get(self.storage.release.remote(name))
+            self.ray.get(self.storage.release.remote(self.incarnation[name]))
             self._start_selfplay(name)
         else:
             self._start_reanalyze(name)
