@@ -29,7 +29,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory (created)")
     p.add_argument("--preset", default="atari50k", choices=["atari50k", "atari100k", "tiny", "cartpole"])
     p.add_argument(
-        "--env-steps", type=positive_int, default=None, help="env step budget (rescales learner steps)"
+        "--env-steps",
+        type=positive_int,
+        default=None,
+        help="env step budget (rescales learner steps); with --resume, lengthens or shortens the run",
     )
     p.add_argument("--device", type=device, default="cpu")
     p.add_argument("--resume", action="store_true", help="continue RUN_DIR from its last checkpoint")

@@ -183,3 +183,26 @@ def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[s
         == 2
     )
     assert np.char.startswith(capsys.readouterr().err, "error:")
+
+
+def test_resume_with_a_new_budget_extends_or_ends_the_run(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    first = finetune(
+        "CartPole-v1",
+        run,
+        None,
+        "cartpole",
+        env_steps=240,
+        overrides=CARTPOLE,
+        progress=False,
+        stop_at_env_step=100,
+    )
+    assert first is None
+    # Longer: the learner steps grow with the budget (same replay ratio), and run.json says what changed.
+    longer = finetune("CartPole-v1", run, None, "cartpole", resume=True, env_steps=300, progress=False)
+    assert longer is not None and longer["env_steps"] == 300
+    assert longer["learner_steps"] == round(round(2500 * 240 / 20000) * 300 / 240)
+    info = json.loads((run / "run.json").read_text())
+    assert info["config"]["env_steps"] == 300 and info["budget_changes"] == [{"env_steps": 300}]
+    with pytest.raises(ConfigError, match="warm-up"):
+        finetune("CartPole-v1", tmp_path / "run", None, "cartpole", resume=True, env_steps=10, progress=False)

@@ -187,6 +187,20 @@ def build_config(
     return cfg
 
 
+def _change_budget(cfg: EZConfig, env_steps: int) -> EZConfig:
+    """``--env-steps`` on ``--resume``: a longer or shorter run, learner steps rescaled to keep the ratio.
+
+    Everything else stays (warm-up, schedules that refer to fractions of the learner steps follow the new
+    total from here on); a budget at or below the steps already taken ends the run at its checkpoint.
+    """
+    if env_steps <= cfg.random_steps:
+        raise ConfigError(
+            f"--env-steps {env_steps} on --resume must exceed the run's random warm-up ({cfg.random_steps} steps)"
+        )
+    learner_steps = max(1, round(cfg.learner_steps * env_steps / cfg.env_steps))
+    return cfg.with_overrides(env_steps=env_steps, learner_steps=learner_steps)
+
+
 def learner_target(cfg: EZConfig, env_steps: int) -> int:
     """Learner steps due after ``env_steps`` transitions (none during the random warm-up)."""
     if env_steps <= cfg.random_steps:
@@ -257,6 +271,10 @@ class Run:
             except ConfigError as e:
                 raise ConfigError(f"{run_file}: {e}") from None
             seed = int(run_info["seed"])
+            if env_steps is not None and env_steps != cfg.env_steps:
+                cfg = _change_budget(cfg, env_steps)
+                changes = [*run_info.get("budget_changes", []), {"env_steps": env_steps}]
+                atomic_write_json(run_file, {**run_info, "config": cfg.to_dict(), "budget_changes": changes})
             if model is None and run_info.get("model") is not None:
                 model = run_info["model"]
             ficc, model_desc = _resolve_ficc(model, device)
