@@ -23,10 +23,11 @@ from ficc_zoo.ez.reanalyze import make_batch
 from ficc_zoo.ez.replay import EpisodeWriter, ReplayBuffer
 from ficc_zoo.ez.selfplay import frame_codec
 
-#: The CartPole run of the Ray test: the cartpole preset (20k env steps, 2,500 learner steps), evaluated
-#: every 4k env steps, with a checkpoint in the middle. The bar: a mean evaluation return >= 195 within
-#: the 20k env steps (the issue's single-process bar allows 30k).
-CARTPOLE_RAY = {"eval_interval": 4_000, "checkpoint_interval": 10_000}
+#: The CartPole run of the Ray test: the cartpole preset (20k env steps, 2,500 learner steps, 8 envs in
+#: one self-play actor: the local backend's experiment), evaluated every 2.5k env steps as in the local
+#: 3-seed table, with a checkpoint in the middle. The bar: a mean evaluation return >= 195 within the
+#: 20k env steps (the single-process bar allows 30k).
+CARTPOLE_RAY = {"eval_interval": 2_500, "checkpoint_interval": 10_000}
 
 
 @pytest.fixture(scope="module")
@@ -210,8 +211,8 @@ def test_cartpole_learns_on_ray_and_survives_a_killed_selfplay_actor(
 ) -> None:
     run_dir = tmp_path / "ray"
     killed: list[int] = []
-    watcher = _kill_when(ray_cluster, run_dir, "selfplay-1", 8000, killed)
-    opts = RayOptions(num_selfplay_workers=2, num_reanalyze_workers=1, selfplay_cpus=0.5, reanalyze_cpus=1.0)
+    watcher = _kill_when(ray_cluster, run_dir, "selfplay-0", 8000, killed)
+    opts = RayOptions(num_selfplay_workers=1, num_reanalyze_workers=1)
     res = finetune(
         "CartPole-v1",
         run_dir,
@@ -227,8 +228,8 @@ def test_cartpole_learns_on_ray_and_survives_a_killed_selfplay_actor(
     print("ray cartpole evaluations:", [e["mean_return"] for e in res["evaluations"]], "killed at", killed)
     # The run went on: the whole budget was collected and trained, the dead worker was restarted once.
     assert res["env_steps"] == 20_000 and res["learner_steps"] == 2500
-    assert res["backend"]["worker_restarts"] == {"selfplay-1": 1}
-    assert "selfplay-1 failed" in (run_dir / "workers.log").read_text()
+    assert res["backend"]["worker_restarts"] == {"selfplay-0": 1}
+    assert "selfplay-0 failed" in (run_dir / "workers.log").read_text()
     # It learns: CartPole is balanced for >= 195 steps on average at an evaluation within the budget.
     # (At this budget the agent's evaluation returns still swing between ~100 and 500 from one
     # evaluation to the next, in both backends, so the bar is not put on the last one alone.)
