@@ -39,8 +39,24 @@ def main() -> None:
         finals, hns = [], []
         for ri, run_str in enumerate(runs):
             run = Path(run_str)
-            res = json.loads((run / "results.json").read_text())
-            evals = res["evaluations"]
+            records = _records(run)
+            if (run / "results.json").is_file():
+                res = json.loads((run / "results.json").read_text())
+                evals = res["evaluations"]
+            else:  # still running (or stopped): its evaluations so far, from the log
+                evals = [
+                    {"env_step": r["step"], "mean_return": r["eval/mean_return"], "hns": r.get("eval/hns")}
+                    for r in records
+                    if "eval/mean_return" in r
+                ]
+                seed = json.loads((run / "run.json").read_text())["seed"]
+                steps = max((int(r.get("learner_step", 0)) for r in records), default=0)
+                res = {
+                    "evaluations": evals,
+                    "final": evals[-1],
+                    "seed": f"{seed} (running)",
+                    "learner_steps": steps,
+                }
             label = name if ri == 0 else None
             ax_eval.plot(
                 [e["env_step"] for e in evals],
@@ -49,7 +65,7 @@ def main() -> None:
                 color=colors[gi],
                 label=label,
             )
-            sp = [(r["step"], r["selfplay/return"]) for r in _records(run) if "selfplay/return" in r]
+            sp = [(r["step"], r["selfplay/return"]) for r in records if "selfplay/return" in r]
             if sp:
                 steps, rets = np.array(sp).T
                 k = min(20, len(rets))
