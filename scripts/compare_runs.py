@@ -75,9 +75,11 @@ def main() -> None:
             hns.append(res["final"]["hns"] if res["final"]["hns"] is not None else float("nan"))
             cells = " | ".join(f"{e['mean_return']:.2f}" for e in evals)
             rows.append(f"| {name} | {res['seed']} | {cells} | {res['learner_steps']} |")
+        known = [h for h in hns if not np.isnan(h)]
+        hns_text = f"; HNS {np.mean(known):.4f}" if known else ""
         print(
             f"{name}: final {np.mean(finals):.2f} +- {np.std(finals):.2f} over {len(finals)} seeds "
-            f"({', '.join(f'{v:.2f}' for v in finals)}); HNS {np.nanmean(hns):.4f}"
+            f"({', '.join(f'{v:.2f}' for v in finals)}){hns_text}"
         )
     print("\n".join(rows))
     for ax, ylabel in ((ax_eval, "evaluation return"), (ax_train, "training episode return (mean of 20)")):
