@@ -69,6 +69,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _overrides(items: list[str]) -> dict[str, object]:
+    from ficc_zoo.config import parse_value
     from ficc_zoo.errors import ConfigError
     from ficc_zoo.ez.config import EZConfig
 
@@ -82,16 +83,10 @@ def _overrides(items: list[str]) -> dict[str, object]:
             raise ConfigError(f"--set {key}: unknown EZConfig field; see docs/efficientzero.md for the names")
         default = getattr(defaults, key)
         try:
-            if isinstance(default, bool):
-                out[key] = raw.lower() in ("1", "true", "yes")
-            elif isinstance(default, int):
-                out[key] = int(raw)
-            elif isinstance(default, float):
-                out[key] = float(raw)
-            elif isinstance(default, tuple):
+            if isinstance(default, tuple):
                 out[key] = tuple(float(v) for v in raw.split(","))
             else:
-                out[key] = raw
+                out[key] = parse_value(raw, default)
         except ValueError:
             raise ConfigError(f"--set {key}={raw!r}: expected {type(default).__name__}") from None
     return out
@@ -112,8 +107,6 @@ def run(args: argparse.Namespace) -> int:
     if args.backend == "ray":
         from ficc_zoo.ez.ray_backend import RayOptions
 
-        if args.worker_cpus <= 0:
-            raise ConfigError(f"--worker-cpus {args.worker_cpus} must be > 0 (e.g. 0.5 or 1)")
         ray_options = RayOptions(
             num_selfplay_workers=args.num_selfplay_workers,
             num_reanalyze_workers=args.num_reanalyze_workers,

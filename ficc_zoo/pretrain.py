@@ -44,6 +44,7 @@ from .errors import CheckpointError, ConfigError, DataError
 from .io import atomic_dir, atomic_write_json, remove_stale_temps
 from .logging_utils import MetricsLogger
 from .model import FICCLoss, FICCModel, count_parameters
+from .signals import StopRequest
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -791,19 +792,7 @@ class Trainer:
                     "datasets": len(self.stores),
                 },
             )
-        stop_flag = {"signal": 0}
-        previous: dict[signal.Signals, Any] = {}
-
-        def _on_signal(signum: int, frame: Any) -> None:
-            if stop_flag["signal"] and signum == signal.SIGINT:
-                raise KeyboardInterrupt
-            stop_flag["signal"] = signum
-
-        import threading
-
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                previous[sig] = signal.signal(sig, _on_signal)
+        stop_request = StopRequest().install()
         progress = None
         if main and cfg.progress:
             from tqdm.auto import tqdm
@@ -846,7 +835,7 @@ class Trainer:
                     acc.zero_()
                     acc_n = 0
                     tick = time.perf_counter()
-                if self._should_stop(stop_flag["signal"]):
+                if self._should_stop(stop_request.signal):
                     interrupted = True
                     break
                 if step % cfg.checkpoint_every == 0 and step < stop:
@@ -864,8 +853,7 @@ class Trainer:
                 progress.close()
             if logger is not None:
                 logger.close()
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
+            stop_request.restore()
         return TrainResult(step=step, interrupted=interrupted, final=final, best_val=self.best_val, last=last)
 
     def _should_stop(self, signum: int) -> bool:

@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import json
 import math
-import signal
-import sys
 import time
 from collections import deque
 from collections.abc import Callable
@@ -33,6 +31,7 @@ import torch
 
 from ..errors import CheckpointError, ConfigError, EnvError
 from ..io import atomic_dir, atomic_write_json, remove_stale_temps
+from ..signals import StopRequest
 from .config import EZConfig
 from .hns import game_name, human_normalized_score
 from .learner import Learner
@@ -528,40 +527,6 @@ class Run:
         self.logger.close()
 
 
-class StopRequest:
-    """SIGINT / SIGTERM while training: the first asks for a checkpoint and a clean stop, a second SIGINT
-    aborts at once (KeyboardInterrupt). Installed only in the main thread."""
-
-    def __init__(self) -> None:
-        self.signal = 0
-        self._previous: dict[int, Any] = {}
-
-    def __enter__(self) -> StopRequest:
-        import threading
-
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._previous[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def _handle(self, signum: int, frame: Any) -> None:
-        if self.signal and signum == signal.SIGINT:
-            raise KeyboardInterrupt
-        self.signal = signum
-        print(
-            "ficc finetune: stopping - saving a checkpoint first (Ctrl-C again quits without saving)",
-            file=sys.stderr,
-            flush=True,
-        )
-
-    def __exit__(self, *exc: object) -> None:
-        for sig, handler in self._previous.items():
-            signal.signal(sig, handler)
-
-    def __bool__(self) -> bool:
-        return self.signal != 0
-
-
 def finetune(
     env_id: str,
     out: str | Path,
@@ -593,7 +558,9 @@ def finetune(
 
         check_ray()
     # Installed before anything slow, so that a Ctrl-C at any point after this still ends in a checkpoint.
-    with StopRequest() as stop:
+    with StopRequest(
+        "ficc finetune: stopping - saving a checkpoint first (Ctrl-C again quits without saving)"
+    ) as stop:
         run = Run(
             env_id,
             out,
@@ -635,6 +602,12 @@ def _train_local(
     bar = tqdm(
         total=cfg.env_steps, initial=state["env_steps"], disable=not progress, unit="step", dynamic_ncols=True
     )
+
+    def learn() -> None:
+        sample = buffer.sample(cfg.batch_size, run.beta(), rng)
+        batch = make_batch(buffer, sample, cfg, learner.target_net, run.num_actions, rng)
+        buffer.update_priorities(sample.ids, run.train(batch))
+
     needs_reset = True
     try:
         while collector is not None and (state["env_steps"] < cfg.env_steps or collector.draining):
@@ -656,9 +629,7 @@ def _train_local(
             # Learner steps due for the transitions collected so far.
             due = learner_target(cfg, state["env_steps"])
             while learner.step < due and len(buffer):
-                sample = buffer.sample(cfg.batch_size, run.beta(), rng)
-                batch = make_batch(buffer, sample, cfg, learner.target_net, run.num_actions, rng)
-                buffer.update_priorities(sample.ids, run.train(batch))
+                learn()
                 if learner.step % cfg.log_interval == 0:
                     recent = run.recent
                     bar.set_postfix(learner=learner.step, ret=f"{np.mean(recent):.1f}" if recent else "-")
@@ -690,9 +661,7 @@ def _train_local(
                 collector.draining = False
         # Whatever learner steps the schedule still owes (the last partial pacing window).
         while learner.step < cfg.learner_steps and len(buffer):
-            sample = buffer.sample(cfg.batch_size, run.beta(), rng)
-            batch = make_batch(buffer, sample, cfg, learner.target_net, run.num_actions, rng)
-            buffer.update_priorities(sample.ids, run.train(batch))
+            learn()
         return run.finish()
     finally:
         bar.close()
@@ -702,7 +671,6 @@ def _train_local(
 
 __all__ = [
     "Run",
-    "StopRequest",
     "build_config",
     "finetune",
     "learner_target",

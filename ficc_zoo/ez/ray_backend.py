@@ -40,8 +40,9 @@ import numpy as np
 import torch
 
 from ..errors import ConfigError, WorkerError
+from ..signals import StopRequest
 from .config import EZConfig
-from .finetune import Run, StopRequest, learner_target, make_env_fns
+from .finetune import Run, learner_target, make_env_fns
 from .networks import EZNetwork
 from .reanalyze import Batch, make_batch
 from .replay import GameBlock, ReplayBuffer, ReplayView, Sample
@@ -88,7 +89,7 @@ class RayOptions:
         if self.max_worker_restarts < 0:
             raise ConfigError("RayOptions.max_worker_restarts must be >= 0")
         if self.selfplay_cpus <= 0 or self.reanalyze_cpus <= 0:
-            raise ConfigError("worker CPU shares must be > 0 (fractions such as 0.5 are fine)")
+            raise ConfigError("worker CPU shares (--worker-cpus) must be > 0; fractions such as 0.5 are fine")
 
 
 def check_ray() -> None:
