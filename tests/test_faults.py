@@ -180,13 +180,16 @@ def test_pretrain_kill9_mid_checkpoint_then_ctrl_c_then_resume(recording: Path, 
     first.send_signal(signal.SIGKILL)
     assert first.wait(60) == -signal.SIGKILL
     assert_pretrain_checkpoints_whole(run)
+    leftovers = set(hidden_temps(ckpts))
     reached, kept = max(train_steps(run)), max(saved_steps(run))
     assert reached - kept <= EVERY, f"lost {reached - kept} steps, more than one interval"
 
     # --resume: starts at the last whole checkpoint, sweeps the killed write away; Ctrl-C then saves.
+    # (The resumed run may itself be writing a checkpoint when we look: only the killed write's
+    # leftovers must be gone.)
     second = start(pretrain_cmd(recording, run, "--resume"))
     wait_for(second, lambda: bool(train_steps(run)) and max(train_steps(run)) >= kept + EVERY + 2, "progress")
-    assert hidden_temps(ckpts) == []
+    assert not leftovers & set(hidden_temps(ckpts)), "the killed write was not swept away"
     second.send_signal(signal.SIGINT)
     _, err = second.communicate(timeout=60)
     assert second.returncode == 130, err
