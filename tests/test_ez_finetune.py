@@ -206,3 +206,10 @@ def test_resume_with_a_new_budget_extends_or_ends_the_run(tmp_path: Path) -> Non
     assert info["config"]["env_steps"] == 300 and info["budget_changes"] == [{"env_steps": 300}]
     with pytest.raises(ConfigError, match="warm-up"):
         finetune("CartPole-v1", tmp_path / "run", None, "cartpole", resume=True, env_steps=10, progress=False)
+    # A finished run given a larger budget goes on; its earlier final evaluation stays in the history.
+    again = finetune("CartPole-v1", run, None, "cartpole", resume=True, env_steps=360, progress=False)
+    assert again is not None and again["env_steps"] == 360 and again["final"]["env_step"] >= 360
+    tags = [
+        e["tag"] for e in json.loads((run / "checkpoint" / "state.json").read_text())["run"]["evaluations"]
+    ]
+    assert tags.count("final") == 1 and tags[-1] == "final" and "extended" in tags

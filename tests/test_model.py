@@ -125,7 +125,7 @@ def test_loss_terms_and_ablations() -> None:
     assert no_dr.diff_decoder is None and float(no_dr.loss(window(no_dr)).diff) == 0.0
     released = FICCModel(FICCConfig.preset("released")).train()
     r = released.loss(window(released, batch=2))
-    assert float(r.state_l1) > 0 and released.projection is not None
+    assert float(r.state_l1.detach()) > 0 and released.projection is not None
     with pytest.raises(ValueError, match="expected frames"):
         model.loss(window(model)[:, :3])
 

@@ -347,6 +347,13 @@ class Run:
         self.resumed = resume and (self.ckpt / "state.json").is_file()
         if self.resumed:
             self._load_checkpoint()
+            if self.state["finished"] and self.state["env_steps"] < cfg.env_steps:
+                # A finished run given a larger --env-steps goes on; its old final evaluation stays in the
+                # history under another tag, so that results.json's "final" is the new budget's.
+                self.state["finished"] = False
+                for evaluation in self.state["evaluations"]:
+                    if evaluation["tag"] == "final":
+                        evaluation["tag"] = "extended"
 
         from ..logging_utils import MetricsLogger
 
