@@ -18,7 +18,14 @@ from ficc_zoo.errors import ConfigError, WorkerError
 from ficc_zoo.ez.config import EZConfig
 from ficc_zoo.ez.finetune import finetune, learner_target
 from ficc_zoo.ez.networks import EZNetwork
-from ficc_zoo.ez.ray_backend import RayOptions, Storage, actor_name, env_allowance, plan_gpus
+from ficc_zoo.ez.ray_backend import (
+    RayOptions,
+    Storage,
+    actor_name,
+    env_allowance,
+    plan_gpus,
+    resource_shortfall,
+)
 from ficc_zoo.ez.reanalyze import make_batch
 from ficc_zoo.ez.replay import EpisodeWriter, ReplayBuffer
 from ficc_zoo.ez.selfplay import frame_codec
@@ -151,6 +158,18 @@ def test_gpu_plan() -> None:
     # The learner keeps half a GPU; the workers share the rest without oversubscribing it.
     assert sp > 0 and re > 0 and 4 * sp + 6 * re + 0.5 <= 4.0 + 1e-9
     assert plan_gpus(RayOptions(selfplay_gpus=0.1, reanalyze_gpus=0.2), 1.0, "cuda") == (0.1, 0.2)
+
+
+def test_resource_shortfall_names_what_does_not_fit() -> None:
+    two_cpus = {"CPU": 2.0}
+    assert resource_shortfall(RayOptions(), 0.0, 0.0, two_cpus) is None
+    assert (
+        resource_shortfall(RayOptions(num_selfplay_workers=2, selfplay_cpus=0.5), 0.0, 0.0, two_cpus) is None
+    )
+    short = resource_shortfall(RayOptions(num_selfplay_workers=2), 0.0, 0.0, two_cpus)
+    assert short is not None and "3 CPUs (2 self-play x 1 + 1 reanalysis x 1) but the cluster has 2" in short
+    short = resource_shortfall(RayOptions(), 0.25, 0.5, {"CPU": 8.0})
+    assert short is not None and "0.75 GPUs" in short and "has 0" in short and "CPU" not in short
 
 
 def test_bad_options_and_flags_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -315,6 +334,22 @@ def test_atari_from_a_ficc_model_fills_the_adapter_on_ray(ray_cluster: Any, tmp_
 
 
 @pytest.mark.slow
+def test_workers_that_do_not_fit_the_cluster_fail_before_the_run_starts(
+    ray_cluster: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Two self-play + one reanalysis worker at 1 CPU each on a 2-CPU cluster: Ray would leave one
+    # pending forever. The run must say so at once, and the corrected command must be able to start.
+    out = tmp_path / "too-many"
+    argv = ["finetune", "CartPole-v1", "--preset", "cartpole", "--model", "none", "--out", str(out)]
+    argv += ["--backend", "ray", "--num-selfplay-workers", "2", "--no-progress"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert (
+        err.count("\n") == 0 and "3 CPUs" in err and "the cluster has 2" in err and "--worker-cpus 0.5" in err
+    )
+    assert not out.exists()
+
+
 def test_cli_runs_the_ray_backend(
     ray_cluster: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -18,6 +18,7 @@ same result as a run that was never interrupted.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
@@ -565,9 +566,17 @@ def finetune(
 
         check_ray()
     # Installed before anything slow, so that a Ctrl-C at any point after this still ends in a checkpoint.
-    with StopRequest(
-        "ficc finetune: stopping - saving a checkpoint first (Ctrl-C again quits without saving)"
-    ) as stop:
+    with contextlib.ExitStack() as stack:
+        stop = stack.enter_context(
+            StopRequest(
+                "ficc finetune: stopping - saving a checkpoint first (Ctrl-C again quits without saving)"
+            )
+        )
+        if backend == "ray":
+            from .ray_backend import cluster
+
+            ray_options = ray_options or RayOptions()
+            stack.enter_context(cluster(ray_options, torch.device(device).type))
         run = Run(
             env_id,
             out,
@@ -584,7 +593,7 @@ def finetune(
             if backend == "ray":
                 from .ray_backend import train_ray
 
-                return train_ray(run, ray_options or RayOptions(), progress=progress, stop=stop)
+                return train_ray(run, ray_options, progress=progress, stop=stop)
             return _train_local(run, progress, stop_at_env_step, stop)
         finally:
             run.close()

@@ -32,6 +32,7 @@ import math
 import sys
 import time
 import traceback
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -117,6 +118,30 @@ def plan_gpus(options: RayOptions, gpus: float, device: str) -> tuple[float, flo
         options.reanalyze_gpus if options.reanalyze_gpus is not None else math.floor(7500 * free / n_re) / 1e4
     )
     return sp, re
+
+
+def resource_shortfall(
+    options: RayOptions, selfplay_gpus: float, reanalyze_gpus: float, resources: dict[str, float]
+) -> str | None:
+    """What the workers ask for beyond the cluster's CPUs / GPUs (None if they fit).
+
+    Ray would otherwise leave the actors that do not fit pending forever, and the run would wait in
+    silence for batches that never come.
+    """
+    n_sp, n_re = options.num_selfplay_workers, options.num_reanalyze_workers
+    short = []
+    for kind, sp, re in (
+        ("CPU", options.selfplay_cpus, options.reanalyze_cpus),
+        ("GPU", selfplay_gpus, reanalyze_gpus),
+    ):
+        need = n_sp * sp + n_re * re
+        have = float(resources.get(kind, 0.0))
+        if need > have + 1e-9:
+            short.append(
+                f"{need:g} {kind}s ({n_sp} self-play x {sp:g} + {n_re} reanalysis x {re:g}) but the cluster "
+                f"has {have:g}"
+            )
+    return "the Ray workers ask for " + " and ".join(short) if short else None
 
 
 def actor_name(run_dir: str | Path, worker: str) -> str:
@@ -315,6 +340,9 @@ class SelfPlay:
         self.rng = np.random.default_rng(seed)
         self.version = -1
 
+    def ready(self) -> bool:
+        return True
+
     def run(self, storage: Any, replay: Any) -> int:
         """Collect until the budget is spent or the run stops; returns the transitions collected."""
         import ray
@@ -368,6 +396,9 @@ class Reanalyze:
         self.net = EZNetwork(self.cfg, *net_args).to(device).eval()
         self.rng = np.random.default_rng(seed)
         self.version = -1
+
+    def ready(self) -> bool:
+        return True
 
     def batch(self, replay: Any, beta: float, target: list[Any]) -> Batch | None:
         import ray
@@ -423,6 +454,7 @@ class _Workers:
         self.selfplay_runs: dict[Any, str] = {}  # run() ref -> name
         self.reanalyze: dict[str, Any] = {}
         self.pending: dict[Any, str] = {}  # batch ref -> reanalysis worker name
+        self.unstarted: dict[str, Any] = {}  # worker name -> its ready() ref, until the actor is placed
         self.target: list[Any] = [0, None]
         for i in range(options.num_selfplay_workers):
             self._start_selfplay(f"selfplay-{i}")
@@ -468,6 +500,7 @@ class _Workers:
             self.worker_device if self.sp_gpus > 0 else "cpu",
         )
         self.selfplay[name] = actor
+        self.unstarted[name] = actor.ready.remote()
         self.selfplay_runs[actor.run.remote(self.storage, self.replay)] = name
 
     def _start_reanalyze(self, name: str) -> None:
@@ -483,6 +516,15 @@ class _Workers:
             opts.worker_threads,
             self.worker_device if self.re_gpus > 0 else "cpu",
         )
+        self.unstarted[name] = self.reanalyze[name].ready.remote()
+
+    def waiting_for_resources(self) -> list[str]:
+        """Workers whose actor Ray has not placed yet (no free CPUs / GPUs for it)."""
+        refs = list(self.unstarted.values())
+        if refs:
+            ready, _ = self.ray.wait(refs, num_returns=len(refs), timeout=0)
+            self.unstarted = {n: r for n, r in self.unstarted.items() if r not in ready}
+        return sorted(self.unstarted)
 
     def _failed(self, name: str, error: BaseException) -> None:
         """Report a dead worker with its traceback; restart it or stop the run."""
@@ -530,8 +572,8 @@ class _Workers:
             ref = self.ray.put({k: v.cpu() for k, v in learner.target_net.state_dict().items()})
             self.target = [version, ref]
 
-    def next_batch(self, beta: float) -> Batch | None:
-        """A batch from the reanalysis pipeline (None if the replay is still empty)."""
+    def next_batch(self, beta: float, stopping: Callable[[], bool] = lambda: False) -> Batch | None:
+        """A batch from the reanalysis pipeline (None if the replay is still empty or ``stopping()``)."""
         per_worker = {name: 0 for name in self.reanalyze}
         for name in self.pending.values():
             per_worker[name] = per_worker.get(name, 0) + 1
@@ -543,11 +585,19 @@ class _Workers:
             ready, _ = self.ray.wait(list(self.pending), num_returns=1, timeout=5.0)
             if ready:
                 break
+            if stopping():
+                return None
             self.check_selfplay()
             waited += 5.0
             if waited >= self.options.stall_warning_s:
+                unplaced = self.waiting_for_resources()
+                why = (
+                    f"{', '.join(unplaced)} not started: Ray has no free CPUs / GPUs for them"
+                    if unplaced
+                    else "reanalysis is slow or stuck"
+                )
                 print(
-                    f"ficc finetune: no batch from reanalysis for {waited:.0f} s; still waiting",
+                    f"ficc finetune: no batch from reanalysis for {waited:.0f} s ({why}); still waiting",
                     file=sys.stderr,
                 )
                 waited = 0.0
@@ -582,10 +632,13 @@ class _Workers:
             ray.kill(actor)
 
 
-def train_ray(
-    run: Run, options: RayOptions, progress: bool = True, stop: StopRequest | None = None
-) -> dict[str, Any]:
-    """Run ``run`` on a Ray cluster (started locally unless ``options.address``); returns results.json."""
+@contextlib.contextmanager
+def cluster(options: RayOptions, device: str) -> Iterator[None]:
+    """Connect to ``options.address`` (or start a local cluster) and check that the workers fit.
+
+    Entered before the run directory is touched, so that a layout the cluster cannot hold fails in one
+    line and the same command, corrected, can start the run.
+    """
     import ray
 
     started = False
@@ -599,6 +652,31 @@ def train_ray(
             configure_logging=False,
         )
         started = True
+    try:
+        resources = ray.cluster_resources()
+        sp_gpus, re_gpus = plan_gpus(options, float(resources.get("GPU", 0.0)), device)
+        shortfall = resource_shortfall(options, sp_gpus, re_gpus, resources)
+        if shortfall is not None:
+            fix = (
+                "give each worker a fraction of a CPU (--worker-cpus 0.5), use fewer workers or a bigger "
+                "cluster (--address)"
+            )
+            if options.address is None:
+                raise ConfigError(f"{shortfall}; {fix}")
+            # A cluster with an autoscaler may still grow to fit them.
+            print(
+                f"ficc finetune: warning: {shortfall}; the rest wait until it grows ({fix})", file=sys.stderr
+            )
+        yield
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def train_ray(
+    run: Run, options: RayOptions, progress: bool = True, stop: StopRequest | None = None
+) -> dict[str, Any]:
+    """Run ``run`` on the Ray cluster that :func:`cluster` connected to; returns results.json."""
     cfg, state, learner = run.cfg, run.state, run.learner
     device = str(learner.device.type)
     workers: _Workers | None = None
@@ -642,7 +720,7 @@ def train_ray(
             if learner.step >= due:
                 workers.wait_progress(state["env_steps"])
                 continue
-            batch = workers.next_batch(run.beta())
+            batch = workers.next_batch(run.beta(), lambda: stop is not None and bool(stop))
             if batch is None:
                 workers.wait_progress(state["env_steps"])
                 continue
@@ -674,8 +752,6 @@ def train_ray(
         bar.close()
         if workers is not None:
             workers.shutdown()
-        if started:
-            ray.shutdown()
 
 
 __all__ = [
@@ -686,7 +762,9 @@ __all__ = [
     "Storage",
     "actor_name",
     "check_ray",
+    "cluster",
     "env_allowance",
     "plan_gpus",
+    "resource_shortfall",
     "train_ray",
 ]
