@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
+import signal
 import threading
 import time
 from pathlib import Path
@@ -348,6 +350,40 @@ def test_workers_that_do_not_fit_the_cluster_fail_before_the_run_starts(
         err.count("\n") == 0 and "3 CPUs" in err and "the cluster has 2" in err and "--worker-cpus 0.5" in err
     )
     assert not out.exists()
+
+
+@pytest.mark.slow
+def test_a_stall_names_the_unplaced_worker_and_ctrl_c_still_saves(
+    ray_cluster: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # With --address (a cluster that might autoscale) a layout that does not fit is only a warning; the
+    # reanalysis actor then stays pending. The stall message must say why, and Ctrl-C must still save.
+    run_dir = tmp_path / "stall"
+    opts = RayOptions(num_selfplay_workers=2, address="auto", stall_warning_s=5.0)
+    cfg = EZConfig.preset("cartpole")
+
+    def interrupt_when_stalled() -> None:
+        metrics = run_dir / "metrics.jsonl"
+        deadline = time.time() + 300
+        while time.time() < deadline:
+            lines = metrics.read_text().splitlines() if metrics.is_file() else []
+            if any(json.loads(line)["step"] >= cfg.random_steps for line in lines if line.strip()):
+                break  # warm-up collected: the learner now waits for batches that cannot come
+            time.sleep(0.2)
+        time.sleep(3 * opts.stall_warning_s)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    thread = threading.Thread(target=interrupt_when_stalled, daemon=True)
+    thread.start()
+    with pytest.raises(KeyboardInterrupt):
+        finetune("CartPole-v1", run_dir, None, "cartpole", progress=False, backend="ray", ray_options=opts)
+    thread.join(timeout=5)
+    err = capsys.readouterr().err
+    assert "warning: the Ray workers ask for 3 CPUs" in err
+    assert "reanalyze-0 not started: Ray has no free CPUs / GPUs for them" in err
+    state = json.loads((run_dir / "checkpoint" / "state.json").read_text())
+    # Saved by the Ctrl-C, not by the schedule (the first scheduled checkpoint is due much later).
+    assert cfg.random_steps <= state["run"]["env_steps"] < cfg.checkpoint_interval
 
 
 def test_cli_runs_the_ray_backend(
