@@ -13,11 +13,13 @@ MCTS of :mod:`ficc_zoo.ez.search` unchanged; only who runs them differs.
       '-- Reanalyze x M  sample + targets (target network) -> Batch to the driver
 
 Back-pressure, not queues: a self-play worker blocks in ``Storage.acquire`` until the learner has caught up
-(it may run ``selfplay_update_interval`` learner steps' worth of env steps ahead), the learner blocks in
+(it may run ``RayOptions.selfplay_lead`` learner steps' worth of env steps ahead), the learner blocks in
 ``Storage.wait_progress`` until enough env steps exist for its next step, and each reanalysis worker has
 at most ``prefetch`` batches in flight. A worker that dies is reported with its traceback (stderr and
 ``RUN_DIR/workers.log``) and restarted with a fresh seed, up to ``max_worker_restarts`` times each; then
 the run stops with :class:`~ficc_zoo.errors.WorkerError` (``--resume`` continues from the last checkpoint).
+:func:`cluster` checks the layout against the cluster's CPUs / GPUs before the run starts, since Ray
+would leave an actor that does not fit pending forever.
 
 Unlike the local backend, a run is not a deterministic function of its seed (actor timing decides which
 data a batch sees), and ``--resume`` drops the episodes that were in flight at the checkpoint.
