@@ -695,7 +695,7 @@ def train_ray(
         workers.publish(version, selfplay=True, target=True)
         collecting = True
         while learner.step < cfg.learner_steps:
-            if stop is not None and stop:
+            if stop:
                 # Episodes in flight are dropped on resume anyway: save now, without draining.
                 run.save_checkpoint(workers.save_replay)
                 raise KeyboardInterrupt
@@ -722,7 +722,7 @@ def train_ray(
             if learner.step >= due:
                 workers.wait_progress(state["env_steps"])
                 continue
-            batch = workers.next_batch(run.beta(), lambda: stop is not None and bool(stop))
+            batch = workers.next_batch(run.beta(), lambda: bool(stop))
             if batch is None:
                 workers.wait_progress(state["env_steps"])
                 continue
